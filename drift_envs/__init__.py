@@ -8,4 +8,34 @@ from drift_envs._headless import choose_headless_gl
 
 choose_headless_gl()  # must run before anything imports mujoco
 
+import gymnasium as _gym  # noqa: E402
+
+from drift_envs.errors import (  # noqa: E402
+    DriftEnvError,
+    InvalidActionError,
+    InvalidArgumentError,
+    SimulationUnstableError,
+)
+from drift_envs.experts import make_expert  # noqa: E402
+
 __version__ = "0.1.0"
+
+MAX_EPISODE_STEPS = 500
+
+ENV_IDS = ("DriftMVS-PickPlace-v0",)
+
+_gym.register(
+    id="DriftMVS-PickPlace-v0",
+    entry_point="drift_envs.tasks.pick_place:PickPlaceEnv",
+    max_episode_steps=MAX_EPISODE_STEPS,
+)
+
+__all__ = [
+    "ENV_IDS",
+    "MAX_EPISODE_STEPS",
+    "DriftEnvError",
+    "InvalidActionError",
+    "InvalidArgumentError",
+    "SimulationUnstableError",
+    "make_expert",
+]

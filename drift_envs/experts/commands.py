@@ -1,0 +1,77 @@
+"""Turn an expert's end-effector command into an action of the env's action space."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from drift_envs.ik import IKBackend, IKTargets, make_ik_backend
+from drift_envs.rotations import CAMERA_FORWARD, GRIPPER_DOWN, level_look_at, relative_euler
+
+if TYPE_CHECKING:
+    from drift_envs.mvs_env import MVSEnv
+
+
+@dataclass
+class ExpertCommand:
+    """A top-down gripper pose turned by ``yaw``, a camera position and an opening."""
+
+    tcp_pos: np.ndarray
+    yaw: float
+    camera_pos: np.ndarray
+    opening: float
+
+    def euler(self) -> np.ndarray:
+        return np.array([0.0, 0.0, self.yaw])
+
+
+def make_joint_ik(env: MVSEnv) -> IKBackend:
+    """An IK of the expert's own (same backend and settings as the env's), for joint actions."""
+    return make_ik_backend(
+        env.ik_backend_name,
+        env.robot_model,
+        posture=env.task.posture,
+        look_at_offset=env.look_at_offset,
+        dt=env.control_dt,
+    )
+
+
+def command_to_action(
+    env: MVSEnv, command: ExpertCommand, joint_ik: IKBackend | None = None
+) -> np.ndarray:
+    """The normalised action in ``env``'s action space that asks for ``command``.
+
+    ``reduced_ee`` takes it as it is; ``ee`` adds the camera orientation the env's IK would
+    choose (looking at the TCP target with a level image); ``joint`` runs ``joint_ik`` (kept in
+    step with the measured joints) one control step towards it.
+    """
+    layout = env.action_layout
+    opening = float(command.opening)
+    if layout.name == "reduced_ee":
+        physical = np.concatenate([command.tcp_pos, command.euler(), command.camera_pos, [opening]])
+    elif layout.name == "ee":
+        look_at = command.tcp_pos + _tcp_rotation(command) @ env.look_at_offset
+        cam_euler = relative_euler(level_look_at(command.camera_pos, look_at), CAMERA_FORWARD)
+        physical = np.concatenate(
+            [command.tcp_pos, command.euler(), command.camera_pos, cam_euler, [opening]]
+        )
+    else:
+        if joint_ik is None:
+            raise ValueError("a joint-space expert needs its own IK (make_joint_ik)")
+        if np.max(np.abs(joint_ik.q - env.robot_q())) > 0.1:
+            joint_ik.reset(env.robot_q())  # the arm went elsewhere: take over from there
+        targets = IKTargets(
+            tcp_pos=command.tcp_pos,
+            tcp_rot=_tcp_rotation(command),
+            camera_pos=command.camera_pos,
+            opening=opening,
+        )
+        physical = np.concatenate([joint_ik.solve(targets), [opening]])
+    return np.clip(layout.to_normalised(physical), -1.0, 1.0).astype(np.float32)
+
+
+def _tcp_rotation(command: ExpertCommand) -> np.ndarray:
+    c, s = np.cos(command.yaw), np.sin(command.yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ GRIPPER_DOWN

@@ -1,0 +1,327 @@
+"""The task-agnostic MVS environment: two xArm7 arms on rails, a gripper and a camera.
+
+A :class:`drift_envs.tasks.base.Task` supplies the scene content, reset sampling, success,
+``environment_state`` and the expert; this class owns the simulation, the IK, the action and
+observation spaces, rendering and error handling. The task environments (for example
+:class:`drift_envs.tasks.pick_place.PickPlaceEnv`) document the spaces in Gymnasium's table
+style.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium import spaces
+
+from drift_envs import scene
+from drift_envs.errors import InvalidActionError, InvalidArgumentError, SimulationUnstableError
+from drift_envs.ik import IKTargets, make_ik_backend
+from drift_envs.rendering import CameraView, prepare_model_for_rendering
+from drift_envs.rotations import CAMERA_FORWARD, GRIPPER_DOWN, from_relative_euler, relative_euler
+from drift_envs.spaces import ACTION_LAYOUTS, AGENT_POS, ActionLayout
+from drift_envs.tasks.base import Task
+
+OBS_TYPES = ("pixels_agent_pos", "pixels", "state")
+REWARD_TYPES = ("sparse", "dense")
+CONTROL_SUBSTEPS = 20  # 1 ms physics steps per 50 Hz control step
+
+
+def _check_positive_int(name: str, value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise InvalidArgumentError(f"{name} must be a positive integer, got {value!r}")
+    return int(value)
+
+
+def _check_choice(name: str, value: Any, choices: Sequence[str]) -> str:
+    if value not in choices:
+        raise InvalidArgumentError(f"{name} must be one of {tuple(choices)}, got {value!r}")
+    return value
+
+
+class MVSEnv(gym.Env[dict, np.ndarray]):
+    """Manipulation with viewpoint selection, for any :class:`Task` (see the task envs)."""
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 50}
+
+    def __init__(
+        self,
+        task: Task,
+        *,
+        obs_type: str = "pixels_agent_pos",
+        action_space: str = "reduced_ee",
+        width: int = 96,
+        height: int = 96,
+        render_mode: str | None = None,
+        render_width: int = 640,
+        render_height: int = 480,
+        render_quality: str = "fast",
+        reward_type: str = "sparse",
+        ik_backend: str = "mink",
+        look_at_offset: Sequence[float] = (0.0, 0.0, 0.0),
+    ):
+        if not isinstance(task, Task):
+            raise InvalidArgumentError(f"task must be a drift_envs Task, got {type(task).__name__}")
+        self.task = task
+        self.obs_type = _check_choice("obs_type", obs_type, OBS_TYPES)
+        self.action_layout: ActionLayout = ACTION_LAYOUTS[
+            _check_choice("action_space", action_space, tuple(ACTION_LAYOUTS))
+        ]
+        self.width = _check_positive_int("width", width)
+        self.height = _check_positive_int("height", height)
+        self.render_width = _check_positive_int("render_width", render_width)
+        self.render_height = _check_positive_int("render_height", render_height)
+        if render_mode is not None:
+            _check_choice("render_mode", render_mode, self.metadata["render_modes"])
+        self.render_mode = render_mode
+        self.reward_type = _check_choice("reward_type", reward_type, REWARD_TYPES)
+
+        # Two models from one spec: the simulation model, and the robot model for the IK
+        # (the same without the task's movable objects).
+        spec = scene.build_spec(task.scene_xml, task.layout)
+        self.model = spec.compile()
+        self.robot_model = scene.robot_spec(spec, task.ik_excluded_bodies).compile()
+        self.data = mujoco.MjData(self.model)
+        task.bind(self.model)
+        self.control_dt = CONTROL_SUBSTEPS * self.model.opt.timestep
+
+        self.ik_backend_name = ik_backend
+        self.look_at_offset = np.asarray(look_at_offset, dtype=float)
+        self.ik = make_ik_backend(
+            ik_backend,
+            self.robot_model,
+            posture=task.posture,
+            look_at_offset=look_at_offset,
+            dt=self.control_dt,
+        )
+        self.start_q = self.ik.settle(task.start_targets(), steps=400)
+        self.start_opening = float(task.start_targets().opening)
+
+        m = self.model
+        self._q_idx = scene.joint_qpos_indices(m, scene.ROBOT_JOINTS)
+        self._robot_act = scene.joint_actuator_indices(m, scene.ROBOT_JOINTS)
+        gain = m.actuator_gainprm[self._robot_act, 0]
+        self._servo_lead = -m.actuator_biasprm[self._robot_act, 2] / gain  # kv / kp
+        self._finger_q = scene.joint_qpos_indices(m, scene.FINGER_JOINTS)
+        self._finger_act = scene.joint_actuator_indices(m, scene.FINGER_JOINTS)
+        self._tcp = m.site(scene.TCP_SITE).id
+        self._camera_site = m.site(scene.CAMERA_SITE).id
+
+        self.action_space = spaces.Box(-1.0, 1.0, (self.action_layout.dim,), np.float32)
+        self.observation_space = self._make_observation_space()
+
+        prepare_model_for_rendering(
+            m,
+            render_quality,
+            [(self.width, self.height), (self.render_width, self.render_height)],
+        )
+        self.render_quality = render_quality
+        self._viewpoint: CameraView | None = None
+        self._overview: CameraView | None = None
+        if self.obs_type != "state":
+            self._viewpoint = CameraView(
+                m, scene.CAMERA_NAME, self.width, self.height, render_quality
+            )
+
+        self._warnings = np.zeros(mujoco.mjtWarning.mjNWARNING.value, dtype=np.int64)
+        self._broken: str | None = None
+
+    # ----------------------------------------------------------------------------- spaces
+
+    def _make_observation_space(self) -> spaces.Dict:
+        agent_pos = spaces.Box(-np.inf, np.inf, (AGENT_POS.dim,), np.float32)
+        pixels = spaces.Dict(
+            {scene.CAMERA_NAME: spaces.Box(0, 255, (self.height, self.width, 3), np.uint8)}
+        )
+        if self.obs_type == "pixels_agent_pos":
+            return spaces.Dict({"pixels": pixels, "agent_pos": agent_pos})
+        if self.obs_type == "pixels":
+            return spaces.Dict({"pixels": pixels})
+        state = spaces.Box(-np.inf, np.inf, (self.task.environment_state_size,), np.float32)
+        return spaces.Dict({"agent_pos": agent_pos, "environment_state": state})
+
+    # ------------------------------------------------------------------------ measurement
+
+    def tcp_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """Measured gripper TCP position (3,) and orientation (3, 3), world frame."""
+        d = self.data
+        return d.site_xpos[self._tcp].copy(), d.site_xmat[self._tcp].reshape(3, 3).copy()
+
+    def camera_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """Measured camera position (3,) and orientation (3, 3; MuJoCo camera convention)."""
+        d = self.data
+        return (
+            d.site_xpos[self._camera_site].copy(),
+            d.site_xmat[self._camera_site].reshape(3, 3).copy(),
+        )
+
+    def opening(self) -> float:
+        """Measured distance between the finger pads (m)."""
+        return float(self.data.qpos[self._finger_q].sum())
+
+    def robot_q(self) -> np.ndarray:
+        """Measured robot joint vector (16,), layout :data:`drift_envs.scene.ROBOT_JOINTS`."""
+        return self.data.qpos[self._q_idx].copy()
+
+    def agent_pos_physical(self) -> np.ndarray:
+        """Measured reduced-action layout in physical units (10,)."""
+        tcp_pos, tcp_rot = self.tcp_pose()
+        cam_pos, _ = self.camera_pose()
+        euler = relative_euler(tcp_rot, GRIPPER_DOWN)
+        return np.concatenate([tcp_pos, euler, cam_pos, [self.opening()]])
+
+    # ------------------------------------------------------------------------- gym API
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict, dict]:
+        super().reset(seed=seed)
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        d.qpos[self._q_idx] = self.start_q
+        d.ctrl[self._robot_act] = self.start_q
+        d.qpos[self._finger_q] = 0.5 * self.start_opening
+        d.ctrl[self._finger_act] = 0.5 * self.start_opening
+        self.ik.reset(self.start_q)
+        self.task.reset(m, d, self.np_random)
+        mujoco.mj_forward(m, d)
+        self._warnings[:] = [w.number for w in d.warning]
+        self._broken = None
+        self._check_simulation()
+        return self._observation(), {"is_success": self.task.is_success(m, d)}
+
+    def step(self, action: np.ndarray) -> tuple[dict, float, bool, bool, dict]:
+        if self._broken is not None:
+            raise SimulationUnstableError(
+                f"the simulation became unstable earlier ({self._broken}); call reset()"
+            )
+        normalised = self._validate_action(action)
+        self._apply(self.action_layout.to_physical(normalised))
+        m, d = self.model, self.data
+        mujoco.mj_step(m, d, nstep=CONTROL_SUBSTEPS)
+        self._check_simulation()
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_camlight(m, d)
+        success = self.task.is_success(m, d)
+        if success:
+            reward = 1.0
+        elif self.reward_type == "dense":
+            reward = float(self.task.dense_reward(m, d))
+        else:
+            reward = 0.0
+        return self._observation(), reward, success, False, {"is_success": success}
+
+    def render(self) -> np.ndarray | None:
+        """The fixed third-person ``overview`` camera at render_width x render_height."""
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array'")
+            return None
+        if self._overview is None:
+            self._overview = CameraView(
+                self.model,
+                scene.OVERVIEW_CAMERA,
+                self.render_width,
+                self.render_height,
+                self.render_quality,
+            )
+        return self._overview.render(self.data)
+
+    def close(self) -> None:
+        for view in (self._viewpoint, self._overview):
+            if view is not None:
+                view.close()
+        self._viewpoint = self._overview = None
+
+    # --------------------------------------------------------------------------- inside
+
+    def _validate_action(self, action: Any) -> np.ndarray:
+        """Reject malformed actions with a ValueError; clip finite values to [-1, 1]."""
+        try:
+            arr = np.asarray(action)
+        except (TypeError, ValueError) as exc:
+            raise InvalidActionError(f"action could not be read as an array: {exc}") from exc
+        if arr.dtype.kind not in "fiu":
+            raise InvalidActionError(
+                f"action must hold real numbers (float or int), got dtype {arr.dtype}"
+            )
+        expected = (self.action_layout.dim,)
+        if arr.shape != expected:
+            raise InvalidActionError(
+                f"action for action_space={self.action_layout.name!r} must have shape "
+                f"{expected}, got {arr.shape}"
+            )
+        arr = arr.astype(np.float64)
+        bad = ~np.isfinite(arr)
+        if bad.any():
+            names = [f"{self.action_layout.labels[i]}={arr[i]}" for i in np.flatnonzero(bad)]
+            raise InvalidActionError(f"action has non-finite entries: {', '.join(names)}")
+        return np.clip(arr, -1.0, 1.0)
+
+    def command_targets(self, physical: np.ndarray) -> IKTargets:
+        """IK targets for an end-effector action in physical units (reduced_ee or ee)."""
+        if self.action_layout.name == "reduced_ee":
+            tcp_pos, euler, cam_pos, opening = (
+                physical[:3],
+                physical[3:6],
+                physical[6:9],
+                physical[9],
+            )
+            cam_rot = None
+        else:
+            tcp_pos, euler, cam_pos = physical[:3], physical[3:6], physical[6:9]
+            cam_rot = from_relative_euler(physical[9:12], CAMERA_FORWARD)
+            opening = physical[12]
+        return IKTargets(
+            tcp_pos=tcp_pos,
+            tcp_rot=from_relative_euler(euler, GRIPPER_DOWN),
+            camera_pos=cam_pos,
+            camera_rot=cam_rot,
+            opening=float(opening),
+        )
+
+    def _apply(self, physical: np.ndarray) -> None:
+        """Turn a physical action into servo targets (via the IK for end-effector spaces)."""
+        d = self.data
+        if self.action_layout.name == "joint":
+            q, opening = physical[:-1], physical[-1]
+            d.ctrl[self._robot_act] = q
+        else:
+            targets = self.command_targets(physical)
+            q_before = self.ik.q
+            q, opening = self.ik.solve(targets), targets.opening
+            # Velocity feed-forward: a position servo's damping term -kv * qdot drags it
+            # (kv / kp) * velocity behind a moving target; shifting the target by that amount
+            # makes the servo a PD controller tracking the IK's position *and* velocity.
+            velocity = (q - q_before) / self.control_dt
+            d.ctrl[self._robot_act] = q + self._servo_lead * velocity
+        d.ctrl[self._finger_act] = 0.5 * opening
+
+    def _check_simulation(self) -> None:
+        """Raise on any new MuJoCo warning or non-finite state; never reset silently."""
+        d = self.data
+        counts = np.array([w.number for w in d.warning], dtype=np.int64)
+        new = np.flatnonzero(counts > self._warnings)
+        self._warnings[:] = counts
+        problems = [mujoco.mjtWarning(int(i)).name for i in new]
+        if not (np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel))):
+            problems.append("non-finite qpos/qvel")
+        if problems:
+            self._broken = f"{', '.join(problems)} at t={d.time:.3f} s"
+            raise SimulationUnstableError(
+                f"MuJoCo reported {self._broken}; the state is kept as it is, call reset()"
+            )
+
+    def _observation(self) -> dict:
+        obs: dict[str, Any] = {}
+        if self._viewpoint is not None:
+            obs["pixels"] = {scene.CAMERA_NAME: self._viewpoint.render(self.data)}
+        if self.obs_type != "pixels":
+            obs["agent_pos"] = AGENT_POS.to_normalised(self.agent_pos_physical()).astype(np.float32)
+        if self.obs_type == "state":
+            obs["environment_state"] = self.task.environment_state(self.model, self.data).astype(
+                np.float32
+            )
+        return obs

@@ -1,0 +1,80 @@
+"""The three action spaces and the ``agent_pos`` layout, normalised to [-1, 1].
+
+Each dimension maps linearly from [-1, 1] to a fixed physical interval ``[low, high]``:
+``physical = low + (a + 1) / 2 * (high - low)``. Positions are in metres in the world frame,
+angles in radians (see :mod:`drift_envs.rotations` for the Euler convention), the opening in
+metres between the finger pads.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from drift_envs.scene import ARM_JOINTS, OPENING_RANGE
+
+PI = float(np.pi)
+
+
+@dataclass(frozen=True)
+class ActionLayout:
+    """Names and physical bounds of the dimensions of one action space."""
+
+    name: str
+    labels: tuple[str, ...]
+    low: np.ndarray
+    high: np.ndarray
+
+    def __post_init__(self) -> None:
+        for arr in (self.low, self.high):
+            arr.setflags(write=False)
+
+    @property
+    def dim(self) -> int:
+        return len(self.labels)
+
+    def to_physical(self, normalised: np.ndarray) -> np.ndarray:
+        return self.low + (np.asarray(normalised, dtype=float) + 1.0) * 0.5 * (self.high - self.low)
+
+    def to_normalised(self, physical: np.ndarray) -> np.ndarray:
+        return 2.0 * (np.asarray(physical, dtype=float) - self.low) / (self.high - self.low) - 1.0
+
+
+def _layout(name: str, rows: list[tuple[str, float, float]]) -> ActionLayout:
+    return ActionLayout(
+        name,
+        tuple(r[0] for r in rows),
+        np.array([r[1] for r in rows], dtype=float),
+        np.array([r[2] for r in rows], dtype=float),
+    )
+
+
+_TCP = [("tcp_x", 0.1, 0.8), ("tcp_y", -0.5, 0.5), ("tcp_z", 0.0, 0.6)]
+_TCP_EULER = [("tcp_roll", -PI, PI), ("tcp_pitch", -PI, PI), ("tcp_yaw", -PI, PI)]
+_CAMERA = [("camera_x", 0.35, 1.1), ("camera_y", -0.6, 0.6), ("camera_z", 0.15, 0.9)]
+_CAMERA_EULER = [("camera_roll", -PI, PI), ("camera_pitch", -PI, PI), ("camera_yaw", -PI, PI)]
+_OPENING = [("opening", *OPENING_RANGE)]
+_RAILS = [("gripper_rail", -0.37, 0.37), ("camera_rail", -0.37, 0.37)]
+# Arm joint bounds: the xArm7 ranges, with the +-2 pi joints (1, 3, 5, 7) narrowed to +-pi so
+# that one unit of action is not a full turn.
+_JOINT_RANGES = {
+    "joint1": (-PI, PI),
+    "joint2": (-2.059, 2.0944),
+    "joint3": (-PI, PI),
+    "joint4": (-0.19198, 3.927),
+    "joint5": (-PI, PI),
+    "joint6": (-1.69297, 3.14159),
+    "joint7": (-PI, PI),
+}
+_ARMS = [
+    (f"{arm}_{j}", *_JOINT_RANGES[j]) for arm in ("gripper_arm", "camera_arm") for j in ARM_JOINTS
+]
+
+REDUCED_EE = _layout("reduced_ee", _TCP + _TCP_EULER + _CAMERA + _OPENING)
+EE = _layout("ee", _TCP + _TCP_EULER + _CAMERA + _CAMERA_EULER + _OPENING)
+JOINT = _layout("joint", _RAILS + _ARMS + _OPENING)
+ACTION_LAYOUTS = {layout.name: layout for layout in (REDUCED_EE, EE, JOINT)}
+
+# agent_pos has the reduced action's layout, measured, normalised with the same bounds.
+AGENT_POS = REDUCED_EE

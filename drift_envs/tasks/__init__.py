@@ -1,0 +1,1 @@
+"""MVS tasks: each supplies scene content, reset sampling, success, state and an expert."""

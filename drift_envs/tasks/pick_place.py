@@ -1,0 +1,235 @@
+"""Pick and place: carry a green cube onto a red target on the floor."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import mujoco
+import numpy as np
+
+from drift_envs.ik.targets import IKTargets
+from drift_envs.mvs_env import MVSEnv
+from drift_envs.rotations import GRIPPER_DOWN
+from drift_envs.scene import TCP_SITE
+from drift_envs.tasks.base import Expert, Task
+
+CUBE_HALF = 0.025
+TARGET_XY = (0.45, 0.10)
+SUCCESS_RADIUS = 0.05
+MIN_START_DISTANCE = 0.15
+# Start region of the cube centre (rejection-sampled to keep MIN_START_DISTANCE from the target).
+CUBE_X = (0.35, 0.55)
+CUBE_Y = (-0.10, 0.05)
+CUBE_YAW = (-np.pi / 4, np.pi / 4)  # a cube repeats every quarter turn
+
+
+class PickPlaceTask(Task):
+    """The cube, the target, their sampling and the success test."""
+
+    scene_xml = "pick_place.xml"
+    ik_excluded_bodies = ("cube", "target")
+    environment_state_size = 10
+
+    def start_targets(self) -> IKTargets:
+        return IKTargets(
+            tcp_pos=np.array([0.30, 0.0, 0.30]),
+            tcp_rot=GRIPPER_DOWN,
+            camera_pos=np.array([0.75, -0.30, 0.50]),
+            opening=0.085,
+        )
+
+    def bind(self, model: mujoco.MjModel) -> None:
+        joint = model.joint("cube")
+        self.cube_qpos = int(joint.qposadr[0])
+        self.cube_qvel = int(joint.dofadr[0])
+        self.cube_body = model.body("cube").id
+        self.cube_geom = model.geom("cube").id
+        self.tcp_site = model.site(TCP_SITE).id
+        self.target_pos = np.array([*TARGET_XY, CUBE_HALF])
+        model.body("target").pos[:2] = TARGET_XY
+
+    def sample_cube_xy(self, rng: np.random.Generator) -> np.ndarray:
+        """Uniform over the start region, at least MIN_START_DISTANCE from the target."""
+        while True:
+            xy = np.array([rng.uniform(*CUBE_X), rng.uniform(*CUBE_Y)])
+            if np.linalg.norm(xy - self.target_pos[:2]) >= MIN_START_DISTANCE:
+                return xy
+
+    def reset(self, model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Generator) -> None:
+        xy = self.sample_cube_xy(rng)
+        yaw = rng.uniform(*CUBE_YAW)
+        self.place_cube(data, np.array([*xy, CUBE_HALF]), yaw)
+
+    def place_cube(self, data: mujoco.MjData, pos: np.ndarray, yaw: float = 0.0) -> None:
+        """Put the cube at ``pos`` turned by ``yaw`` about the vertical, at rest."""
+        q = self.cube_qpos
+        data.qpos[q : q + 3] = pos
+        data.qpos[q + 3 : q + 7] = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
+        data.qvel[self.cube_qvel : self.cube_qvel + 6] = 0.0
+
+    def cube_pos(self, data: mujoco.MjData) -> np.ndarray:
+        return data.qpos[self.cube_qpos : self.cube_qpos + 3].copy()
+
+    def cube_quat(self, data: mujoco.MjData) -> np.ndarray:
+        return data.qpos[self.cube_qpos + 3 : self.cube_qpos + 7].copy()
+
+    def environment_state(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+        return np.concatenate([self.cube_pos(data), self.cube_quat(data), self.target_pos])
+
+    def is_success(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
+        return bool(np.linalg.norm(self.cube_pos(data) - self.target_pos) < SUCCESS_RADIUS)
+
+    def dense_reward(self, model: mujoco.MjModel, data: mujoco.MjData) -> float:
+        tcp = data.site_xpos[self.tcp_site]
+        cube = self.cube_pos(data)
+        reach = 1.0 - np.tanh(10.0 * np.linalg.norm(tcp - cube))
+        place = 1.0 - np.tanh(10.0 * np.linalg.norm(cube - self.target_pos))
+        return float(0.25 * reach + 0.5 * place)
+
+    def make_expert(self, env: MVSEnv) -> Expert:
+        from drift_envs.experts.pick_place import PickPlaceExpert
+
+        return PickPlaceExpert(env)
+
+
+class PickPlaceEnv(MVSEnv):
+    """``DriftMVS-PickPlace-v0``: pick up a green cube and put it on a red target.
+
+    Two UFactory xArm7 arms stand on linear rails along world y, 0.9 m apart: the *gripper
+    arm* (rail at x = 0, parallel-jaw gripper) and the *camera arm* (rail at x = 0.9, a
+    D435-like camera named ``viewpoint`` on its flange). The agent moves the gripper and the
+    camera's position; inverse kinematics (mink) drives both rails and all fourteen joints,
+    points the camera's optical axis at the gripper's fingertips and keeps the image level.
+    Physics runs at 1 kHz with 20 substeps per action (50 Hz control).
+
+    ## Action space
+
+    ``action_space="reduced_ee"`` (default): ``Box(-1, 1, (10,), float32)``, absolute targets
+    mapped linearly from [-1, 1] to the physical bounds below (world frame). Finite values
+    outside [-1, 1] are clipped to it; NaN, inf, a wrong shape or a non-numeric dtype raise
+    ``ValueError`` (:class:`drift_envs.errors.InvalidActionError`).
+
+    | Index | Action                                   | Min    | Max   | Unit |
+    |-------|------------------------------------------|--------|-------|------|
+    | 0     | gripper TCP x                            | 0.1    | 0.8   | m    |
+    | 1     | gripper TCP y                            | -0.5   | 0.5   | m    |
+    | 2     | gripper TCP z                            | 0.0    | 0.6   | m    |
+    | 3     | gripper roll (about world x)             | -pi    | pi    | rad  |
+    | 4     | gripper pitch (about world y)            | -pi    | pi    | rad  |
+    | 5     | gripper yaw (about world z)              | -pi    | pi    | rad  |
+    | 6     | camera x                                 | 0.35   | 1.1   | m    |
+    | 7     | camera y                                 | -0.6   | 0.6   | m    |
+    | 8     | camera z                                 | 0.15   | 0.9   | m    |
+    | 9     | gripper opening (distance between pads)  | 0.0    | 0.085 | m    |
+
+    The gripper angles are extrinsic x-y-z Euler angles *relative to the top-down grasp*
+    (TCP z axis down, fingers opening along world y), so a top-down grasp reads (0, 0, 0) and
+    the singularity (pitch = +-pi/2) is a horizontal gripper. The camera's orientation is not
+    an action: it looks at the look-at point (keyword ``look_at_offset``, in the TCP frame;
+    default the TCP, midway between the finger pads) with a level image. The rails are not
+    actions either: the IK uses them. Targets out of reach give the closest reachable pose.
+
+    ``action_space="ee"``: ``Box(-1, 1, (13,))``: indices 0-8 as above, 9-11 the camera's
+    roll, pitch, yaw (bounds +-pi) relative to a level camera looking along world -x, 12 the
+    opening. ``action_space="joint"``: ``Box(-1, 1, (17,))``: gripper rail and camera rail
+    (+-0.37 m), the gripper arm's joints 1-7 then the camera arm's joints 1-7 (the xArm7
+    ranges, joints 1, 3, 5, 7 narrowed to +-pi), the opening; sent to the servos directly.
+
+    ## Observation space
+
+    A ``Dict``; keyword ``obs_type``:
+
+    - ``"pixels_agent_pos"`` (default): ``{"pixels": {"viewpoint": uint8 (height, width, 3)},
+      "agent_pos": float32 (10,)}``;
+    - ``"pixels"``: ``{"pixels": {"viewpoint": ...}}``;
+    - ``"state"``: ``{"agent_pos": float32 (10,), "environment_state": float32 (10,)}``.
+
+    ``agent_pos`` is the *measured* pose in the reduced action's layout, normalised with the
+    same bounds (so it lies in [-1, 1] while the robot is inside them):
+
+    | Index | Observation                         | Normalised from |
+    |-------|-------------------------------------|-----------------|
+    | 0-2   | gripper TCP position                | action 0-2      |
+    | 3-5   | gripper Euler angles (as above)     | action 3-5      |
+    | 6-8   | camera optical-centre position      | action 6-8      |
+    | 9     | opening between the finger pads     | action 9        |
+
+    ``environment_state`` (not normalised, world frame):
+
+    | Index | Observation                                   | Unit |
+    |-------|-----------------------------------------------|------|
+    | 0-2   | cube centre position                          | m    |
+    | 3-6   | cube orientation quaternion (w, x, y, z)      |      |
+    | 7-9   | target position (at cube-centre height)       | m    |
+
+    ## Rewards
+
+    ``reward_type="sparse"`` (default): 1.0 on success, else 0. ``"dense"``: 1.0 on success,
+    else ``0.25 * (1 - tanh(10 |tcp - cube|)) + 0.5 * (1 - tanh(10 |cube - target|))``.
+
+    ## Starting state
+
+    Both arms start in one fixed pose (TCP at (0.30, 0, 0.30) pointing down, gripper open;
+    camera at (0.75, -0.30, 0.50) looking at the fingertips). The cube (0.05 m, 0.1 kg) rests
+    on the floor with its centre drawn uniformly from x in [0.35, 0.55], y in [-0.10, 0.05]
+    (rejection-sampled to lie at least 0.15 m from the target) and a yaw uniform in
+    [-pi/4, pi/4], all from ``self.np_random``. The target is fixed at (0.45, 0.10) on the
+    floor (radius 0.02 m, no collision).
+
+    ## Episode end
+
+    Terminated on success: the cube centre within 0.05 m of the target point (0.45, 0.10,
+    0.025). Truncated after 500 steps (10 s) by the ``TimeLimit`` that ``gym.make`` adds.
+    ``info["is_success"]`` reports success at every step. A MuJoCo warning (diverging
+    simulation, full contact buffer, ...) raises
+    :class:`drift_envs.errors.SimulationUnstableError`; the env then refuses to step until
+    ``reset`` and never resets on its own.
+
+    ## Arguments
+
+    | Keyword          | Default              | Meaning                                         |
+    |------------------|----------------------|-------------------------------------------------|
+    | obs_type         | "pixels_agent_pos"   | "pixels_agent_pos", "pixels" or "state"         |
+    | action_space     | "reduced_ee"         | "reduced_ee", "ee" or "joint"                   |
+    | width, height    | 96, 96               | size of the ``viewpoint`` image                 |
+    | render_mode      | None                 | "rgb_array": ``render()`` returns the overview  |
+    | render_width/height | 640, 480          | size of ``render()`` frames                     |
+    | render_quality   | "fast"               | "pretty" adds shadows and 4x multisampling      |
+    | reward_type      | "sparse"             | "sparse" or "dense"                             |
+    | ik_backend       | "mink"               | the IK backend                                  |
+    | look_at_offset   | (0, 0, 0)            | look-at point in the TCP frame (m)              |
+
+    ## Version history
+
+    - v0: first version.
+    """
+
+    def __init__(
+        self,
+        *,
+        obs_type: str = "pixels_agent_pos",
+        action_space: str = "reduced_ee",
+        width: int = 96,
+        height: int = 96,
+        render_mode: str | None = None,
+        render_width: int = 640,
+        render_height: int = 480,
+        render_quality: str = "fast",
+        reward_type: str = "sparse",
+        ik_backend: str = "mink",
+        look_at_offset: Sequence[float] = (0.0, 0.0, 0.0),
+    ):
+        super().__init__(
+            PickPlaceTask(),
+            obs_type=obs_type,
+            action_space=action_space,
+            width=width,
+            height=height,
+            render_mode=render_mode,
+            render_width=render_width,
+            render_height=render_height,
+            render_quality=render_quality,
+            reward_type=reward_type,
+            ik_backend=ik_backend,
+            look_at_offset=look_at_offset,
+        )
