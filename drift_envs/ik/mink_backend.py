@@ -17,6 +17,9 @@ from drift_envs.ik.targets import IKTargets
 # Joint speed limits: the xArm7's rated 180 deg/s for the arm joints; rails 0.6 m/s.
 ARM_SPEED = np.pi
 RAIL_SPEED = 0.6
+# How far ahead along its way to the target the look-at point is taken (m): about one step of
+# a fast (1 m/s) gripper.
+LOOK_AHEAD = 0.02
 
 
 def _subtree_geoms(model: mujoco.MjModel, body: str, colliding: bool = True) -> list[int]:
@@ -24,6 +27,20 @@ def _subtree_geoms(model: mujoco.MjModel, body: str, colliding: bool = True) -> 
     if colliding:
         ids = [g for g in ids if model.geom_contype[g] or model.geom_conaffinity[g]]
     return ids
+
+
+class _CollisionLimit(mink.CollisionAvoidanceLimit):
+    """mink's collision avoidance with its bound on the QP's *displacement*.
+
+    mink 1.3 bounds the normal displacement by ``gain * (d - d_min) / dt``, a velocity: with a
+    20 ms step that lets one step close 40 times the remaining gap and go deep into the
+    obstacle (the limit never pushes back out). Evaluated with ``dt = 1`` the bound is
+    ``gain * (d - d_min)``, a displacement like the QP's other constraints.
+    """
+
+    def compute_qp_inequalities(self, configuration: mink.Configuration, dt: float):
+        del dt
+        return super().compute_qp_inequalities(configuration, 1.0)
 
 
 class MinkIK(IKBackend):
@@ -80,6 +97,7 @@ class MinkIK(IKBackend):
         self.look_at_offset = offset
         self.dt = float(dt)
         self.iterations = iterations
+        self.look_ahead = LOOK_AHEAD
         self.configuration = mink.Configuration(model)
         self._q_idx = scene.joint_qpos_indices(model, scene.ROBOT_JOINTS)
         self._finger_idx = scene.joint_qpos_indices(model, scene.FINGER_JOINTS)
@@ -118,13 +136,13 @@ class MinkIK(IKBackend):
                     for name in scene.ROBOT_JOINTS
                 },
             ),
-            mink.CollisionAvoidanceLimit(
+            _CollisionLimit(
                 model,
                 [(gripper_geoms, camera_geoms)],
                 minimum_distance_from_collisions=0.03,
                 collision_detection_distance=0.1,
             ),
-            mink.CollisionAvoidanceLimit(
+            _CollisionLimit(
                 model,
                 [(low_gripper + low_camera, floor)],
                 minimum_distance_from_collisions=0.002,
@@ -143,13 +161,20 @@ class MinkIK(IKBackend):
     def q(self) -> np.ndarray:
         return self.configuration.data.qpos[self._q_idx].copy()
 
-    def look_at_point(self) -> np.ndarray:
-        """The default look-at point at the current solution (world frame)."""
+    def look_at_point(self, tcp_target: np.ndarray | None = None) -> np.ndarray:
+        """The default look-at point (world frame): ``look_at_offset`` in the TCP frame.
+
+        With ``tcp_target`` the TCP is taken where this step will move it: towards the target
+        by at most ``LOOK_AHEAD`` (the camera and gripper move in the same QP, so aiming at
+        the TCP's start of step would leave the camera one step behind a moving gripper).
+        """
         data = self.configuration.data
-        return (
-            data.site_xpos[self._tcp_id]
-            + data.site_xmat[self._tcp_id].reshape(3, 3) @ self.look_at_offset
-        )
+        tcp = data.site_xpos[self._tcp_id]
+        if tcp_target is not None:
+            ahead = np.asarray(tcp_target) - tcp
+            dist = float(np.linalg.norm(ahead))
+            tcp = tcp + (ahead if dist <= self.look_ahead else ahead * (self.look_ahead / dist))
+        return tcp + data.site_xmat[self._tcp_id].reshape(3, 3) @ self.look_at_offset
 
     def solve(self, targets: IKTargets) -> np.ndarray:
         data = self.configuration.data
@@ -170,7 +195,9 @@ class MinkIK(IKBackend):
         dt = self.dt / self.iterations
         for _ in range(self.iterations):
             if targets.camera_rot is None:
-                point = self.look_at_point() if targets.look_at is None else targets.look_at
+                point = (
+                    self.look_at_point(targets.tcp_pos) if targets.look_at is None else targets.look_at
+                )
                 self.look_at_task.set_target(point)
             try:
                 velocity = mink.solve_ik(

@@ -1,0 +1,246 @@
+"""The camera-pointing IK: its custom task, tracking, pointing, limits and collisions."""
+
+from __future__ import annotations
+
+import mink
+import mujoco
+import numpy as np
+import pytest
+
+from drift_envs import scene
+from drift_envs.errors import InvalidArgumentError
+from drift_envs.ik import IKTargets, make_ik_backend
+from drift_envs.ik.level_task import LevelTask
+from drift_envs.rotations import (
+    CAMERA_FORWARD,
+    GRIPPER_DOWN,
+    euler_to_matrix,
+    from_relative_euler,
+)
+from drift_envs.tasks.base import READY_POSTURE
+from drift_envs.tasks.pick_place import PickPlaceEnv
+from tests.envs.helpers import reduced_action
+
+
+def _rotation_error_deg(a: np.ndarray, b: np.ndarray) -> float:
+    cos = (np.trace(a.T @ b) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+def _random_robot_q(model: mujoco.MjModel, rng: np.random.Generator) -> np.ndarray:
+    ranges = scene.joint_ranges(model, scene.ROBOT_JOINTS)
+    return rng.uniform(ranges[:, 0], ranges[:, 1]) * 0.6 + 0.4 * READY_POSTURE
+
+
+@pytest.fixture(scope="module")
+def robot_model() -> mujoco.MjModel:
+    spec = scene.build_spec("pick_place.xml")
+    return scene.robot_spec(spec, ("cube", "target")).compile()
+
+
+def test_level_task_jacobian_matches_finite_differences(robot_model):
+    config = mink.Configuration(robot_model)
+    task = LevelTask(scene.CAMERA_SITE)
+    q_idx = scene.joint_qpos_indices(robot_model, scene.ROBOT_JOINTS)
+    rng = np.random.default_rng(0)
+    eps = 1e-6
+    for _ in range(5):
+        q = config.q
+        q[q_idx] = _random_robot_q(robot_model, rng)
+        config.update(q)
+        jac = task.compute_jacobian(config)
+        numeric = np.zeros_like(jac)
+        for i in range(robot_model.nv):
+            dq = np.zeros(robot_model.nv)
+            dq[i] = eps
+            plus, minus = q.copy(), q.copy()
+            mujoco.mj_integratePos(robot_model, plus, dq, 1.0)
+            mujoco.mj_integratePos(robot_model, minus, -dq, 1.0)
+            config.update(plus)
+            e_plus = task.compute_error(config)
+            config.update(minus)
+            e_minus = task.compute_error(config)
+            numeric[:, i] = (e_plus - e_minus) / (2 * eps)
+        config.update(q)
+        np.testing.assert_allclose(jac, numeric, atol=1e-6)
+        assert np.abs(jac).max() > 1e-3  # the camera arm's joints do move the roll
+
+
+def test_level_task_error_is_the_image_roll(robot_model):
+    config = mink.Configuration(robot_model)
+    task = LevelTask(scene.CAMERA_SITE)
+    cam = robot_model.site(scene.CAMERA_SITE).id
+    rng = np.random.default_rng(1)
+    q_idx = scene.joint_qpos_indices(robot_model, scene.ROBOT_JOINTS)
+    for _ in range(5):
+        q = config.q
+        q[q_idx] = _random_robot_q(robot_model, rng)
+        config.update(q)
+        rot = config.data.site_xmat[cam].reshape(3, 3)
+        roll = np.arctan2(rot[2, 0], rot[2, 1])  # image x and y axes against world up
+        assert task.compute_error(config)[0] == pytest.approx(roll, abs=1e-12)
+
+
+def test_unknown_backend_and_bad_arguments_are_rejected(robot_model):
+    with pytest.raises(InvalidArgumentError, match="ik_backend"):
+        make_ik_backend("nonexistent", robot_model, posture=READY_POSTURE)
+    with pytest.raises(InvalidArgumentError, match="look_at_offset"):
+        make_ik_backend("mink", robot_model, posture=READY_POSTURE, look_at_offset=(0, 0))
+    with pytest.raises(InvalidArgumentError, match="posture"):
+        make_ik_backend("mink", robot_model, posture=np.zeros(3))
+
+
+def test_reachable_targets_are_reached_within_5mm_and_2deg(state_env):
+    """Physical TCP (after the servos settle) against random reachable pose targets."""
+    env = state_env
+    env.reset(seed=0)
+    rng = np.random.default_rng(2)
+    for _ in range(6):
+        tcp = rng.uniform([0.3, -0.2, 0.08], [0.6, 0.2, 0.35])
+        euler = rng.uniform([-0.3, -0.3, -1.0], [0.3, 0.3, 1.0])
+        camera = rng.uniform([0.65, -0.4, 0.35], [0.85, 0.1, 0.6])
+        action = reduced_action(env, tcp, euler, camera)
+        for _ in range(60):
+            env.step(action)
+        pos, rot = env.tcp_pose()
+        target_rot = from_relative_euler(euler, GRIPPER_DOWN)
+        assert np.linalg.norm(pos - tcp) < 0.005
+        assert _rotation_error_deg(rot, target_rot) < 2.0
+        assert np.linalg.norm(env.camera_pose()[0] - camera) < 0.005
+
+
+def _pixel_error(env: PickPlaceEnv, point: np.ndarray) -> float:
+    """Distance (pixels) of ``point``'s projection from the centre of the viewpoint image."""
+    cam = env.model.camera(scene.CAMERA_NAME).id
+    pos = env.data.cam_xpos[cam]
+    rot = env.data.cam_xmat[cam].reshape(3, 3)
+    local = rot.T @ (point - pos)
+    assert local[2] < 0  # in front of the camera
+    focal = 0.5 * env.height / np.tan(np.radians(env.model.cam_fovy[cam]) / 2)
+    return float(focal * np.hypot(local[0], local[1]) / -local[2])
+
+
+@pytest.mark.parametrize("offset", [(0.0, 0.0, 0.0), (0.0, 0.0, -0.08)])
+def test_look_at_point_stays_at_the_image_centre_while_the_gripper_moves(offset):
+    env = PickPlaceEnv(obs_type="state", look_at_offset=offset)  # 96 x 96 image
+    env.reset(seed=0)
+    errors, level = [], []
+    centre = np.array([0.45, 0.0, 0.2])
+    for t in range(-40, 150):  # 40 steps to get to the start of the loop, then measure
+        phase = 2 * np.pi * max(t, 0) / 75  # a loop of 0.8 m every 1.5 s: up to 0.6 m/s
+        tcp = centre + np.array(
+            [0.1 * np.cos(phase), 0.15 * np.sin(phase), 0.05 * np.sin(2 * phase)]
+        )
+        camera = np.array([0.75, -0.3 + 0.1 * np.sin(phase / 2), 0.5])
+        env.step(reduced_action(env, tcp, (0.0, 0.0, 0.3 * np.sin(phase)), camera))
+        if t >= 0:
+            tcp_pos, tcp_rot = env.tcp_pose()
+            errors.append(_pixel_error(env, tcp_pos + tcp_rot @ np.asarray(offset)))
+            cam_rot = env.data.cam_xmat[env.model.camera(scene.CAMERA_NAME).id].reshape(3, 3)
+            level.append((cam_rot[2, 0], cam_rot[2, 1]))
+    level = np.array(level)
+    assert max(errors) < 3.0, f"look-at point up to {max(errors):.2f} px off centre"
+    assert np.degrees(np.abs(np.arcsin(level[:, 0]))).max() < 1.0  # image x stays horizontal
+    assert np.all(level[:, 1] > 0)  # and the image is upright
+    env.close()
+
+
+def test_ee_space_reaches_a_given_camera_orientation():
+    env = PickPlaceEnv(obs_type="state", action_space="ee")
+    env.reset(seed=0)
+    physical = env.agent_pos_physical()
+    cam_euler = np.array([0.0, 0.5, 0.4])  # pitched down, turned
+    action = np.concatenate([physical[:9], cam_euler, physical[9:]])
+    for _ in range(60):
+        env.step(env.action_layout.to_normalised(action).astype(np.float32))
+    _, cam_rot = env.camera_pose()
+    assert _rotation_error_deg(cam_rot, euler_to_matrix(cam_euler) @ CAMERA_FORWARD) < 2.0
+    env.close()
+
+
+def _reachable_distances(env: PickPlaceEnv, target: np.ndarray, n: int) -> float:
+    """Smallest TCP-to-target distance over random configurations of the gripper arm."""
+    model, data = env.robot_model, mujoco.MjData(env.robot_model)
+    q_idx = scene.joint_qpos_indices(model, scene.ROBOT_JOINTS)
+    ranges = scene.joint_ranges(model, scene.ROBOT_JOINTS)
+    tcp = model.site(scene.TCP_SITE).id
+    rng = np.random.default_rng(3)
+    best = np.inf
+    for _ in range(n):
+        data.qpos[q_idx] = rng.uniform(ranges[:, 0], ranges[:, 1])
+        mujoco.mj_kinematics(model, data)
+        best = min(best, float(np.linalg.norm(data.site_xpos[tcp] - target)))
+    return best
+
+
+def test_unreachable_target_gives_the_closest_reachable_pose(state_env):
+    env = state_env
+    env.reset(seed=0)
+    ik = env.ik
+    target = np.array([1.6, 0.9, 0.4])  # far outside the gripper arm's reach
+    targets = IKTargets(target, GRIPPER_DOWN, np.array([0.75, -0.3, 0.5]), opening=0.085)
+    distances = []
+    tcp = env.robot_model.site(scene.TCP_SITE).id
+    for _ in range(150):
+        q = ik.solve(targets)
+        assert np.all(np.isfinite(q))
+        distances.append(np.linalg.norm(ik.configuration.data.site_xpos[tcp] - target))
+    ranges = scene.joint_ranges(env.robot_model, scene.ROBOT_JOINTS)
+    assert np.all(q >= ranges[:, 0] - 1e-3) and np.all(q <= ranges[:, 1] + 1e-3)
+    assert distances[-1] < distances[0] - 0.5
+    assert abs(distances[-1] - distances[-2]) < 1e-4  # settled, not oscillating
+    # No random configuration of the arm comes closer (up to a centimetre).
+    assert distances[-1] <= _reachable_distances(env, target, 20000) + 0.01
+
+
+def test_random_extreme_targets_never_give_nan_or_exceptions(state_env):
+    env = state_env
+    env.reset(seed=0)
+    rng = np.random.default_rng(4)
+    for _ in range(50):
+        action = rng.choice([-1.0, 1.0], size=10).astype(np.float32)
+        env.step(action)
+        assert np.all(np.isfinite(env.ik.q))
+    assert env.ik.failures == 0
+
+
+def _min_distance(model, data, geoms_a, geoms_b) -> float:
+    fromto = np.zeros(6)
+    return min(
+        mujoco.mj_geomDistance(model, data, a, b, 1.0, fromto) for a in geoms_a for b in geoms_b
+    )
+
+
+def _arm_geoms(model, role: str) -> list[int]:
+    ids = mink.get_subtree_geom_ids(model, model.body(role + "link2").id)
+    return [g for g in ids if model.geom_contype[g]]
+
+
+def test_arms_keep_apart_when_the_gripper_is_sent_into_the_camera(state_env):
+    env = state_env
+    env.reset(seed=0)
+    camera = np.array([0.7, -0.1, 0.35])
+    for _ in range(60):
+        env.step(reduced_action(env, np.array([0.45, 0.0, 0.3]), camera=camera))
+    for _ in range(80):  # now aim the TCP at the camera itself
+        env.step(reduced_action(env, camera, camera=camera))
+    model, data = env.model, env.data
+    gap = _min_distance(
+        model, data, _arm_geoms(model, scene.GRIPPER_ARM), _arm_geoms(model, scene.CAMERA_ARM)
+    )
+    assert gap > 0.025  # the IK keeps 0.03 m; the servos follow within a few mm
+    assert np.linalg.norm(env.tcp_pose()[0] - camera) < 0.1  # the arms did meet
+
+
+def test_gripper_stops_at_the_floor(state_env):
+    env = state_env
+    env.reset(seed=0)
+    env.task.place_cube(env.data, np.array([0.2, 0.4, 0.025]))  # out of the way
+    for _ in range(80):
+        env.step(reduced_action(env, np.array([0.45, -0.2, -0.05]), opening=0.0))
+    for model, data in ((env.model, env.data), (env.robot_model, env.ik.configuration.data)):
+        pads = [model.geom(n).id for n in scene.PAD_GEOMS]
+        floor = [model.geom(scene.FLOOR_GEOM).id]
+        # Physics and the IK's own solution: the pads stop at the floor, not 7 cm below it.
+        assert _min_distance(model, data, pads, floor) > -0.001
+    assert env.tcp_pose()[0][2] > 0.018  # the pads reach 0.02 below the TCP
