@@ -98,6 +98,8 @@ class MVSEnv(gym.Env[dict, np.ndarray]):
             dt=self.control_dt,
         )
         self.start_q = self.ik.settle(task.start_targets(), steps=400)
+        # From here on the posture task keeps the arms near their start shape.
+        self.ik.set_posture(self.start_q)
         self.start_opening = float(task.start_targets().opening)
 
         m = self.model
@@ -188,7 +190,7 @@ class MVSEnv(gym.Env[dict, np.ndarray]):
         self.ik.reset(self.start_q)
         self.task.reset(m, d, self.np_random)
         mujoco.mj_forward(m, d)
-        self._warnings[:] = [w.number for w in d.warning]
+        self._warnings[:] = d.warning.number
         self._broken = None
         self._check_simulation()
         return self._observation(), {"is_success": self.task.is_success(m, d)}
@@ -302,7 +304,7 @@ class MVSEnv(gym.Env[dict, np.ndarray]):
     def _check_simulation(self) -> None:
         """Raise on any new MuJoCo warning or non-finite state; never reset silently."""
         d = self.data
-        counts = np.array([w.number for w in d.warning], dtype=np.int64)
+        counts = d.warning.number.astype(np.int64)
         new = np.flatnonzero(counts > self._warnings)
         self._warnings[:] = counts
         problems = [mujoco.mjtWarning(int(i)).name for i in new]

@@ -1,8 +1,10 @@
 """Offscreen rendering of one camera at one image size, fast by default.
 
 Software OpenGL (Mesa on a CPU) spends most of a frame on shadows and multisampling: about
-45 ms per frame with them here, about 1 ms for a small frame without. ``quality="fast"`` turns
-both off (and reflections); ``"pretty"`` keeps MuJoCo's defaults for videos.
+45 ms per frame with them here, a few ms for a small frame without. ``quality="fast"`` turns
+both off (and reflections) and tessellates the capsules and cylinders more coarsely (12
+slices, 8 stacks instead of 28 and 16: half the cost of a 96 x 96 frame, invisible at that
+size); ``"pretty"`` keeps MuJoCo's defaults for videos.
 """
 
 from __future__ import annotations
@@ -23,7 +25,10 @@ def prepare_model_for_rendering(
         raise InvalidArgumentError(f"render_quality must be one of {QUALITIES}, got {quality!r}")
     model.vis.global_.offwidth = max([model.vis.global_.offwidth, *(w for w, _ in sizes)])
     model.vis.global_.offheight = max([model.vis.global_.offheight, *(h for _, h in sizes)])
-    model.vis.quality.offsamples = 0 if quality == "fast" else 4
+    fast = quality == "fast"
+    model.vis.quality.offsamples = 0 if fast else 4
+    model.vis.quality.numslices = 12 if fast else 28
+    model.vis.quality.numstacks = 8 if fast else 16
 
 
 class CameraView:

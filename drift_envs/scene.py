@@ -42,6 +42,7 @@ CAMERA_BASE = CAMERA_ARM + "link_base"
 PAD_GEOMS = (GRIPPER_ARM + "left_pad", GRIPPER_ARM + "right_pad")
 FLOOR_GEOM = "floor"
 OPENING_RANGE = (0.0, 0.085)  # metres between the finger pads
+ELBOW_IK_MAX = 2.69  # rad: joint4 just short of the stretched arm (2.742), see robot_spec
 
 # Collision bits (contype / conaffinity): world 1, gripper arm 2, camera arm 4, objects 8.
 WORLD_BIT, GRIPPER_BIT, CAMERA_BIT, OBJECT_BIT = 1, 2, 4, 8
@@ -106,15 +107,22 @@ def build_spec(scene_file: str, layout: Layout = Layout()) -> mujoco.MjSpec:
 
 
 def robot_spec(spec: mujoco.MjSpec, excluded_bodies: Sequence[str]) -> mujoco.MjSpec:
-    """A copy of ``spec`` without the named bodies (a task's movable objects): the IK model.
+    """A copy of ``spec`` for the IK: without the named bodies (a task's movable objects) and
+    with the elbows kept on one side of the stretched arm.
 
-    What stays (room, furniture, rails, arms, tools) is what the arms must avoid and move."""
+    What stays (room, furniture, rails, arms, tools) is what the arms must avoid and move.
+    joint4's range [-0.19, 3.93] spans both elbow branches, which meet at the stretched arm
+    (joint4 = 2.742, a singularity); a differential IK that crosses into the other branch can
+    get stuck against the joint limit there, so the IK model stops at ``ELBOW_IK_MAX``."""
     robot = spec.copy()
     for name in excluded_bodies:
         body = robot.body(name)
         if body is None:
             raise InvalidArgumentError(f"no body named {name!r} to leave out of the IK model")
         robot.delete(body)
+    for arm in (GRIPPER_ARM, CAMERA_ARM):
+        joint = robot.joint(arm + "joint4")
+        joint.range = [joint.range[0], ELBOW_IK_MAX]
     return robot
 
 

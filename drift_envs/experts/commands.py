@@ -32,7 +32,7 @@ def make_joint_ik(env: MVSEnv) -> IKBackend:
     return make_ik_backend(
         env.ik_backend_name,
         env.robot_model,
-        posture=env.task.posture,
+        posture=env.start_q,
         look_at_offset=env.look_at_offset,
         dt=env.control_dt,
     )

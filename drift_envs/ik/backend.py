@@ -29,6 +29,10 @@ class IKBackend(abc.ABC):
         """Set the commanded joint vector (16,), for example to the measured one."""
 
     @abc.abstractmethod
+    def set_posture(self, q: np.ndarray) -> None:
+        """Set the joint vector (16,) the posture task pulls towards."""
+
+    @abc.abstractmethod
     def solve(self, targets: IKTargets) -> np.ndarray:
         """Advance one control step towards ``targets``; return the joint vector (16,)."""
 

@@ -7,6 +7,7 @@ from collections.abc import Sequence
 import mink
 import mujoco
 import numpy as np
+from mink.limits.collision_avoidance_limit import compute_contact_normal_jacobian
 
 from drift_envs import scene
 from drift_envs.errors import InvalidArgumentError
@@ -20,6 +21,11 @@ RAIL_SPEED = 0.6
 # How far ahead along its way to the target the look-at point is taken (m): about one step of
 # a fast (1 m/s) gripper.
 LOOK_AHEAD = 0.02
+RAIL_POSTURE_SHARE = 10.0
+# Tikhonov damping of every QP (added to the Hessian's diagonal): near a singular arm (a
+# stretched elbow, aligned wrist axes) millimetre errors otherwise ask for velocity-limited
+# joint swings that flip sign every step.
+DAMPING = 1e-4
 
 
 def _subtree_geoms(model: mujoco.MjModel, body: str, colliding: bool = True) -> list[int]:
@@ -30,17 +36,44 @@ def _subtree_geoms(model: mujoco.MjModel, body: str, colliding: bool = True) -> 
 
 
 class _CollisionLimit(mink.CollisionAvoidanceLimit):
-    """mink's collision avoidance with its bound on the QP's *displacement*.
+    """mink's collision avoidance, with its bound on the QP's displacement and a push back.
 
-    mink 1.3 bounds the normal displacement by ``gain * (d - d_min) / dt``, a velocity: with a
-    20 ms step that lets one step close 40 times the remaining gap and go deep into the
-    obstacle (the limit never pushes back out). Evaluated with ``dt = 1`` the bound is
-    ``gain * (d - d_min)``, a displacement like the QP's other constraints.
+    For each geom pair closer than ``collision_detection_distance`` the normal displacement
+    towards each other is bounded by ``gain * (d - d_min)``. Two differences to mink 1.3's own
+    bound ``gain * (d - d_min) / dt`` (zero once ``d < d_min``): it is a displacement like the
+    QP's other constraints (divided by a 20 ms dt it let one step close 40 times the gap), and
+    below ``d_min`` it turns negative and pushes the pair apart, so the second-order creep of
+    sliding contacts (closest points switching between boxes and capsules) cannot accumulate.
+    Only pairs within range become QP rows. With ``push_back = False`` the bound is clipped
+    at zero (never approach, never push): always feasible, the fallback when pushing apart
+    and the other limits cannot all be met in one step.
     """
+
+    push_back: bool = True
 
     def compute_qp_inequalities(self, configuration: mink.Configuration, dt: float):
         del dt
-        return super().compute_qp_inequalities(configuration, 1.0)
+        model, data = self.model, configuration.data
+        if self.broadphase and self.max_num_contacts >= self.broadphase_min_pairs:
+            indices = self._broadphase_survivors(data)
+        else:
+            indices = range(self.max_num_contacts)
+        rows, bounds = [], []
+        far = self.collision_detection_distance
+        for idx in indices:
+            geom1, geom2 = self.geom_id_pairs[idx]
+            dist = mujoco.mj_geomDistance(model, data, geom1, geom2, far, self._fromto)
+            if dist >= far - 1e-12:
+                continue
+            row = compute_contact_normal_jacobian(
+                model, data, geom1, geom2, self._fromto, self._normal, self._jac1, self._jac2
+            )
+            rows.append(-row if dist >= 0 else row)  # the normal flips inside a penetration
+            bound = self.gain * (dist - self.minimum_distance_from_collisions)
+            bounds.append(bound if self.push_back else max(bound, 0.0))
+        if not rows:
+            return mink.Constraint()
+        return mink.Constraint(G=np.array(rows), h=np.array(bounds))
 
 
 class MinkIK(IKBackend):
@@ -58,7 +91,9 @@ class MinkIK(IKBackend):
         look_at_offset: the default look-at point, in the TCP frame (m).
         dt: control period (s); velocity limits bound each step to ``speed * dt``.
         iterations: QP solves per :meth:`solve` call (each over ``dt / iterations``).
-        posture_cost: weight of the posture task relative to the TCP position task.
+        posture_cost: weight of the posture task on the arm joints, relative to the TCP
+            position task. The rails get ten times that, so a carriage moves when the arm's
+            reach needs it and otherwise stays put.
     """
 
     def __init__(
@@ -117,25 +152,18 @@ class MinkIK(IKBackend):
         self.camera_pose_task = mink.FrameTask(
             scene.CAMERA_SITE, "site", position_cost=1.0, orientation_cost=0.5, lm_damping=1.0
         )
-        self.posture_task = mink.PostureTask(model, cost=posture_cost)
-        q_posture = self.configuration.q
-        q_posture[self._q_idx] = posture
-        self.posture_task.set_target(q_posture)
+        cost = np.full(model.nv, posture_cost)
+        rails = scene.joint_dof_indices(model, scene.ROBOT_JOINTS[:2])
+        cost[rails] = RAIL_POSTURE_SHARE * posture_cost
+        self.posture_task = mink.PostureTask(model, cost=cost)
+        self.set_posture(posture)
 
         gripper_geoms = _subtree_geoms(model, scene.GRIPPER_ARM + "link2")
         camera_geoms = _subtree_geoms(model, scene.CAMERA_ARM + "link2")
         low_gripper = _subtree_geoms(model, scene.GRIPPER_ARM + "link4")
         low_camera = _subtree_geoms(model, scene.CAMERA_ARM + "link4")
         floor = [model.geom(scene.FLOOR_GEOM).id]
-        self.limits: list[mink.Limit] = [
-            mink.ConfigurationLimit(model, min_distance_from_limits=0.005),
-            mink.VelocityLimit(
-                model,
-                {
-                    name: (RAIL_SPEED if name.endswith("rail") else ARM_SPEED)
-                    for name in scene.ROBOT_JOINTS
-                },
-            ),
+        self._collision_limits = [
             _CollisionLimit(
                 model,
                 [(gripper_geoms, camera_geoms)],
@@ -149,7 +177,23 @@ class MinkIK(IKBackend):
                 collision_detection_distance=0.05,
             ),
         ]
+        self.limits: list[mink.Limit] = [
+            mink.ConfigurationLimit(model, min_distance_from_limits=0.005),
+            mink.VelocityLimit(
+                model,
+                {
+                    name: (RAIL_SPEED if name.endswith("rail") else ARM_SPEED)
+                    for name in scene.ROBOT_JOINTS
+                },
+            ),
+            *self._collision_limits,
+        ]
         self.reset(posture)
+
+    def set_posture(self, q: np.ndarray) -> None:
+        full = self.configuration.q
+        full[self._q_idx] = q
+        self.posture_task.set_target(full)
 
     def reset(self, q: np.ndarray) -> None:
         q = np.asarray(q, dtype=float)
@@ -196,21 +240,32 @@ class MinkIK(IKBackend):
         for _ in range(self.iterations):
             if targets.camera_rot is None:
                 point = (
-                    self.look_at_point(targets.tcp_pos) if targets.look_at is None else targets.look_at
+                    self.look_at_point(targets.tcp_pos)
+                    if targets.look_at is None
+                    else targets.look_at
                 )
                 self.look_at_task.set_target(point)
-            try:
-                velocity = mink.solve_ik(
-                    self.configuration, tasks, dt, "daqp", damping=1e-9, limits=self.limits
-                )
-            except mink.NoSolutionFound:
-                self.failures += 1
-                break
-            if not np.all(np.isfinite(velocity)):
+            velocity = self._solve_qp(tasks, dt)
+            if velocity is None:
                 self.failures += 1
                 break
             self.configuration.integrate_inplace(velocity, dt)
         return self.q
+
+    def _solve_qp(self, tasks: list, dt: float) -> np.ndarray | None:
+        """One QP; if pushing colliding pairs apart is infeasible, retry without the push."""
+        for push_back in (True, False):
+            for limit in self._collision_limits:
+                limit.push_back = push_back
+            try:
+                velocity = mink.solve_ik(
+                    self.configuration, tasks, dt, "daqp", damping=DAMPING, limits=self.limits
+                )
+            except mink.NoSolutionFound:
+                continue
+            if np.all(np.isfinite(velocity)):
+                return velocity
+        return None
 
 
 def _se3(rot: np.ndarray, pos: np.ndarray) -> mink.SE3:

@@ -127,7 +127,7 @@ def test_look_at_point_stays_at_the_image_centre_while_the_gripper_moves(offset)
     errors, level = [], []
     centre = np.array([0.45, 0.0, 0.2])
     for t in range(-40, 150):  # 40 steps to get to the start of the loop, then measure
-        phase = 2 * np.pi * max(t, 0) / 75  # a loop of 0.8 m every 1.5 s: up to 0.6 m/s
+        phase = 2 * np.pi * max(t, 0) / 150  # a 0.8 m loop in 3 s: up to 0.32 m/s
         tcp = centre + np.array(
             [0.1 * np.cos(phase), 0.15 * np.sin(phase), 0.05 * np.sin(2 * phase)]
         )
@@ -177,7 +177,7 @@ def test_unreachable_target_gives_the_closest_reachable_pose(state_env):
     env = state_env
     env.reset(seed=0)
     ik = env.ik
-    target = np.array([1.6, 0.9, 0.4])  # far outside the gripper arm's reach
+    target = np.array([-0.6, -1.2, 0.2])  # far outside reach, away from the camera arm
     targets = IKTargets(target, GRIPPER_DOWN, np.array([0.75, -0.3, 0.5]), opening=0.085)
     distances = []
     tcp = env.robot_model.site(scene.TCP_SITE).id

@@ -1,0 +1,226 @@
+"""Environment step cost against the bare physics of the same model, on one core.
+
+    python benchmarks/env_speed.py            # about a minute
+    python benchmarks/env_speed.py --rounds 3 --steps 100 --profile
+
+For each observation configuration (state only, 96x96 pixels, 640x480 pixels) it times
+``env.step`` (IK, 20 physics steps, observation, success test) on a replay of a recorded
+expert episode, and 20 bare ``mj_step`` calls of the same model and state. The two are
+interleaved round by round (the machines are shared and noisy), single-threaded and pinned
+to one CPU core; it prints medians over the rounds and the ratio to the bare physics. A
+breakdown shows where a state-only step's time goes: the IK solve (QP iterations, collision
+rows), the physics, the observation and rendering.
+"""
+
+from __future__ import annotations
+
+import os
+
+# One thread everywhere, set before numpy, MuJoCo or Mesa are loaded.
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "LP_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import drift_envs  # noqa: E402  (first: it picks the headless GL backend before MuJoCo loads)
+
+# isort: split
+import argparse  # noqa: E402
+import statistics  # noqa: E402
+import time  # noqa: E402
+from dataclasses import dataclass  # noqa: E402
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from drift_envs.mvs_env import CONTROL_SUBSTEPS  # noqa: E402
+from drift_envs.tasks.pick_place import PickPlaceEnv  # noqa: E402
+
+CONFIGS = {
+    "state": {"obs_type": "state"},
+    "pixels 96x96": {"obs_type": "pixels_agent_pos", "width": 96, "height": 96},
+    "pixels 640x480": {"obs_type": "pixels_agent_pos", "width": 640, "height": 480},
+}
+GOALS = {"state": 500.0, "pixels 96x96": 200.0}  # steps per second (issue 2)
+
+
+@dataclass
+class Args:
+    rounds: int = 7
+    steps: int = 150
+    profile: bool = False
+
+
+def pin_to_one_core() -> int:
+    core = min(os.sched_getaffinity(0))
+    os.sched_setaffinity(0, {core})
+    return core
+
+
+def record_expert_actions(seed: int = 0) -> list[np.ndarray]:
+    """One successful expert episode's actions (reduced_ee), replayed by every timing."""
+    env = PickPlaceEnv(obs_type="state")
+    expert = drift_envs.make_expert(env)
+    env.reset(seed=seed)
+    actions = []
+    for _ in range(500):
+        actions.append(expert.act())
+        _, _, terminated, truncated, _ = env.step(actions[-1])
+        if terminated or truncated:
+            break
+    env.close()
+    return actions
+
+
+class Replay:
+    """Steps an env through the recorded actions, resetting (untimed) at the episode's end."""
+
+    def __init__(self, env: PickPlaceEnv, actions: list[np.ndarray]):
+        self.env, self.actions, self.index = env, actions, 0
+        env.reset(seed=0)
+
+    def time_steps(self, n: int) -> float:
+        total = 0.0
+        for _ in range(n):
+            if self.index == len(self.actions):
+                self.env.reset(seed=0)
+                self.index = 0
+            action = self.actions[self.index]
+            self.index += 1
+            start = time.perf_counter()
+            self.env.step(action)
+            total += time.perf_counter() - start
+        return total / n
+
+
+def time_bare_physics(model: mujoco.MjModel, data: mujoco.MjData, n: int) -> float:
+    """20 mj_step calls per control step, same model, from the env's current state."""
+    start = time.perf_counter()
+    for _ in range(n):
+        mujoco.mj_step(model, data, nstep=CONTROL_SUBSTEPS)
+    return (time.perf_counter() - start) / n
+
+
+def breakdown(actions: list[np.ndarray], steps: int) -> None:
+    """Where a state-only step's time goes, measured piece by piece on the same replay."""
+    env = PickPlaceEnv(obs_type="state")
+    env.reset(seed=0)
+    ik = env.ik
+    rows = [0]
+    counted = [0]
+    original = type(ik._collision_limits[0]).compute_qp_inequalities
+
+    def counting(self, configuration, dt):  # count active collision rows per QP
+        constraint = original(self, configuration, dt)
+        rows[0] += 0 if constraint.G is None else constraint.G.shape[0]
+        return constraint
+
+    kinematics_calls = [0]
+    real_kinematics = mujoco.mj_kinematics
+
+    def kinematics(m, d):
+        kinematics_calls[0] += 1
+        real_kinematics(m, d)
+
+    t_ik = t_phys = t_obs = 0.0
+    n = min(steps, len(actions))
+    limit_class = type(ik._collision_limits[0])
+    limit_class.compute_qp_inequalities = counting
+    mujoco.mj_kinematics = kinematics
+    try:
+        for action in actions[:n]:
+            physical = env.action_layout.to_physical(np.clip(action, -1, 1))
+            start = time.perf_counter()
+            env._apply(physical)
+            t_ik += time.perf_counter() - start
+            start = time.perf_counter()
+            mujoco.mj_step(env.model, env.data, nstep=CONTROL_SUBSTEPS)
+            t_phys += time.perf_counter() - start
+            start = time.perf_counter()
+            env._check_simulation()
+            real_kinematics(env.model, env.data)
+            mujoco.mj_camlight(env.model, env.data)
+            env.task.is_success(env.model, env.data)
+            env._observation()
+            t_obs += time.perf_counter() - start
+            counted[0] += 1
+    finally:
+        limit_class.compute_qp_inequalities = original
+        mujoco.mj_kinematics = real_kinematics
+    pairs = sum(len(limit.geom_id_pairs) for limit in ik._collision_limits)
+    print(f"\nbreakdown of a state-only step ({n} replayed expert steps, one run):")
+    print(f"  IK (action -> servo targets): {1e3 * t_ik / n:.3f} ms")
+    print(f"    QP iterations per step: {ik.iterations}; QP size: {env.robot_model.nv} variables")
+    print(
+        f"    collision pairs: {pairs} candidate, {rows[0] / max(counted[0], 1):.1f} active rows"
+        f" per step (the rest culled by bounding spheres)"
+    )
+    print(f"    mj_kinematics calls per step inside the IK: {kinematics_calls[0] / n:.1f}")
+    print(f"  physics (20 x mj_step):        {1e3 * t_phys / n:.3f} ms")
+    print(f"  checks + observation:          {1e3 * t_obs / n:.3f} ms")
+    for size in ((96, 96), (640, 480)):
+        pix = PickPlaceEnv(width=size[0], height=size[1])
+        pix.reset(seed=0)
+        view = pix._viewpoint
+        assert view is not None
+        view.render(pix.data)
+        start = time.perf_counter()
+        for _ in range(50):
+            view.render(pix.data)
+        ms = 1e3 * (time.perf_counter() - start) / 50
+        print(f"  render {size[0]}x{size[1]} viewpoint: {ms:.3f} ms")
+        pix.close()
+    env.close()
+
+
+def main(args: Args) -> dict[str, dict[str, float]]:
+    core = pin_to_one_core()
+    print(f"pinned to CPU core {core}; {args.rounds} interleaved rounds of {args.steps} steps")
+    actions = record_expert_actions()
+    replays = {name: Replay(PickPlaceEnv(**kw), actions) for name, kw in CONFIGS.items()}
+    env_ms: dict[str, list[float]] = {name: [] for name in CONFIGS}
+    bare_ms: dict[str, list[float]] = {name: [] for name in CONFIGS}
+    for replay in replays.values():  # warm-up: first renders, caches
+        replay.time_steps(10)
+    for _ in range(args.rounds):
+        for name, replay in replays.items():
+            env_ms[name].append(1e3 * replay.time_steps(args.steps))
+            physics = mujoco.MjData(replay.env.model)
+            mujoco.mj_copyData(physics, replay.env.model, replay.env.data)
+            bare_ms[name].append(1e3 * time_bare_physics(replay.env.model, physics, args.steps))
+
+    results = {}
+    print(
+        f"\n{'observation':<16}{'ms/step':>9}{'steps/s':>9}{'bare ms':>9}{'ratio':>8}{'goal':>10}"
+    )
+    for name in CONFIGS:
+        ms, bare = statistics.median(env_ms[name]), statistics.median(bare_ms[name])
+        ratio = statistics.median(e / b for e, b in zip(env_ms[name], bare_ms[name], strict=True))
+        goal = GOALS.get(name)
+        verdict = "" if goal is None else f"{goal:.0f}/s {'met' if 1e3 / ms >= goal else 'MISSED'}"
+        print(f"{name:<16}{ms:9.3f}{1e3 / ms:9.0f}{bare:9.3f}{ratio:7.1f}x{verdict:>14}")
+        results[name] = {"ms": ms, "bare_ms": bare, "ratio": ratio}
+    print("(ms/step and bare ms: medians over rounds; ratio: median of per-round ratios)")
+    for replay in replays.values():
+        replay.env.close()
+    breakdown(actions, args.steps)
+    if args.profile:
+        import cProfile
+        import pstats
+
+        replay = Replay(PickPlaceEnv(obs_type="state"), actions)
+        profiler = cProfile.Profile()
+        profiler.runcall(replay.time_steps, args.steps)
+        pstats.Stats(profiler).sort_stats("tottime").print_stats(15)
+    return results
+
+
+def parse_args(argv: list[str] | None = None) -> Args:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rounds", type=int, default=Args.rounds)
+    parser.add_argument("--steps", type=int, default=Args.steps)
+    parser.add_argument("--profile", action="store_true")
+    ns = parser.parse_args(argv)
+    return Args(ns.rounds, ns.steps, ns.profile)
+
+
+if __name__ == "__main__":
+    main(parse_args())

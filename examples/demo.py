@@ -1,0 +1,89 @@
+"""Headless rollout of the scripted pick-and-place expert: writes an mp4, prints the success.
+
+    python examples/demo.py                    # one episode, seed 0, runs/demo.mp4
+    python examples/demo.py --episodes 5 --pretty
+
+The video shows the fixed ``overview`` camera next to the arm camera's ``viewpoint`` image
+(the policy's observation, scaled up).
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+from pathlib import Path
+
+import gymnasium as gym
+import imageio.v2 as imageio
+import numpy as np
+
+import drift_envs
+
+
+@dataclass
+class Args:
+    seed: int = 0
+    episodes: int = 1
+    out: str = "runs/demo.mp4"
+    pretty: bool = False  # shadows and multisampling (slower under software rendering)
+    frame_every: int = 2  # keep every n-th control step (50 Hz / 2 = 25 fps)
+
+
+def parse_args(argv: list[str] | None = None) -> Args:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    defaults = Args()
+    parser.add_argument("--seed", type=int, default=defaults.seed)
+    parser.add_argument("--episodes", type=int, default=defaults.episodes)
+    parser.add_argument("--out", default=defaults.out)
+    parser.add_argument("--pretty", action="store_true")
+    parser.add_argument("--frame-every", type=int, default=defaults.frame_every)
+    ns = parser.parse_args(argv)
+    return Args(ns.seed, ns.episodes, ns.out, ns.pretty, ns.frame_every)
+
+
+def side_by_side(overview: np.ndarray, viewpoint: np.ndarray) -> np.ndarray:
+    """The overview frame with the viewpoint image scaled to its height on the right."""
+    scale = max(1, overview.shape[0] // viewpoint.shape[0])
+    big = viewpoint.repeat(scale, axis=0).repeat(scale, axis=1)
+    canvas = np.zeros((overview.shape[0], overview.shape[1] + big.shape[1], 3), np.uint8)
+    canvas[:, : overview.shape[1]] = overview
+    canvas[: big.shape[0], overview.shape[1] :] = big
+    return canvas
+
+
+def main(args: Args) -> list[bool]:
+    env = gym.make(
+        "DriftMVS-PickPlace-v0",
+        render_mode="rgb_array",
+        render_width=480,
+        render_height=360,
+        width=120,
+        height=90,
+        render_quality="pretty" if args.pretty else "fast",
+    )
+    expert = drift_envs.make_expert(env)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    successes = []
+    with imageio.get_writer(out, fps=50 // args.frame_every, macro_block_size=8) as video:
+        for episode in range(args.episodes):
+            obs, _ = env.reset(seed=args.seed + episode)
+            expert.reset()
+            step, done, info = 0, False, {"is_success": False}
+            while not done:
+                if step % args.frame_every == 0:
+                    video.append_data(side_by_side(env.render(), obs["pixels"]["viewpoint"]))
+                obs, _, terminated, truncated, info = env.step(expert.act())
+                done = terminated or truncated
+                step += 1
+            video.append_data(side_by_side(env.render(), obs["pixels"]["viewpoint"]))
+            successes.append(bool(info["is_success"]))
+            seed = args.seed + episode
+            print(f"episode {episode} (seed {seed}): success={successes[-1]}, {step} steps")
+    env.close()
+    print(f"success rate {np.mean(successes):.2f} over {len(successes)} episode(s); video: {out}")
+    return successes
+
+
+if __name__ == "__main__":
+    main(parse_args())
