@@ -5,7 +5,8 @@
 
 For each observation configuration (state only, 96x96 pixels, 640x480 pixels) it times
 ``env.step`` (IK, 20 physics steps, observation, success test) on a replay of a recorded
-expert episode, and 20 bare ``mj_step`` calls of the same model and state. The two are
+expert episode, and the bare physics of the same episode: the same model, the recorded servo
+targets, 20 ``mj_step`` calls per control step. The two are
 interleaved round by round (the machines are shared and noisy), single-threaded and pinned
 to one CPU core; it prints medians over the rounds and the ratio to the bare physics. A
 breakdown shows where a state-only step's time goes: the IK solve (QP iterations, collision
@@ -55,19 +56,20 @@ def pin_to_one_core() -> int:
     return core
 
 
-def record_expert_actions(seed: int = 0) -> list[np.ndarray]:
-    """One successful expert episode's actions (reduced_ee), replayed by every timing."""
+def record_expert_episode(seed: int = 0) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """One expert episode's actions (reduced_ee) and the servo targets they produced."""
     env = PickPlaceEnv(obs_type="state")
     expert = drift_envs.make_expert(env)
     env.reset(seed=seed)
-    actions = []
+    actions, controls = [], []
     for _ in range(500):
         actions.append(expert.act())
         _, _, terminated, truncated, _ = env.step(actions[-1])
+        controls.append(env.data.ctrl.copy())
         if terminated or truncated:
             break
     env.close()
-    return actions
+    return actions, controls
 
 
 class Replay:
@@ -91,12 +93,29 @@ class Replay:
         return total / n
 
 
-def time_bare_physics(model: mujoco.MjModel, data: mujoco.MjData, n: int) -> float:
-    """20 mj_step calls per control step, same model, from the env's current state."""
-    start = time.perf_counter()
-    for _ in range(n):
-        mujoco.mj_step(model, data, nstep=CONTROL_SUBSTEPS)
-    return (time.perf_counter() - start) / n
+class BarePhysics:
+    """The same episode without the env: the recorded servo targets, 20 mj_step each."""
+
+    def __init__(self, env: PickPlaceEnv, controls: list[np.ndarray]):
+        self.model, self.controls, self.index = env.model, controls, 0
+        env.reset(seed=0)
+        self.start = mujoco.MjData(env.model)
+        mujoco.mj_copyData(self.start, env.model, env.data)
+        self.data = mujoco.MjData(env.model)
+        mujoco.mj_copyData(self.data, env.model, self.start)
+
+    def time_steps(self, n: int) -> float:
+        total = 0.0
+        for _ in range(n):
+            if self.index == len(self.controls):
+                mujoco.mj_copyData(self.data, self.model, self.start)
+                self.index = 0
+            start = time.perf_counter()
+            self.data.ctrl[:] = self.controls[self.index]
+            mujoco.mj_step(self.model, self.data, nstep=CONTROL_SUBSTEPS)
+            total += time.perf_counter() - start
+            self.index += 1
+        return total / n
 
 
 def breakdown(actions: list[np.ndarray], steps: int) -> None:
@@ -174,8 +193,9 @@ def breakdown(actions: list[np.ndarray], steps: int) -> None:
 def main(args: Args) -> dict[str, dict[str, float]]:
     core = pin_to_one_core()
     print(f"pinned to CPU core {core}; {args.rounds} interleaved rounds of {args.steps} steps")
-    actions = record_expert_actions()
+    actions, controls = record_expert_episode()
     replays = {name: Replay(PickPlaceEnv(**kw), actions) for name, kw in CONFIGS.items()}
+    bare = {name: BarePhysics(replay.env, controls) for name, replay in replays.items()}
     env_ms: dict[str, list[float]] = {name: [] for name in CONFIGS}
     bare_ms: dict[str, list[float]] = {name: [] for name in CONFIGS}
     for replay in replays.values():  # warm-up: first renders, caches
@@ -183,9 +203,7 @@ def main(args: Args) -> dict[str, dict[str, float]]:
     for _ in range(args.rounds):
         for name, replay in replays.items():
             env_ms[name].append(1e3 * replay.time_steps(args.steps))
-            physics = mujoco.MjData(replay.env.model)
-            mujoco.mj_copyData(physics, replay.env.model, replay.env.data)
-            bare_ms[name].append(1e3 * time_bare_physics(replay.env.model, physics, args.steps))
+            bare_ms[name].append(1e3 * bare[name].time_steps(args.steps))
 
     results = {}
     print(
