@@ -178,12 +178,10 @@ def breakdown(actions: list[np.ndarray], steps: int) -> None:
     for size in ((96, 96), (640, 480)):
         pix = PickPlaceEnv(width=size[0], height=size[1])
         pix.reset(seed=0)
-        view = pix._viewpoint
-        assert view is not None
-        view.render(pix.data)
+        pix.render_viewpoint()
         start = time.perf_counter()
         for _ in range(50):
-            view.render(pix.data)
+            pix.render_viewpoint()
         ms = 1e3 * (time.perf_counter() - start) / 50
         print(f"  render {size[0]}x{size[1]} viewpoint: {ms:.3f} ms")
         pix.close()

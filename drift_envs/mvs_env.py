@@ -121,12 +121,11 @@ class MVSEnv(gym.Env[dict, np.ndarray]):
             [(self.width, self.height), (self.render_width, self.render_height)],
         )
         self.render_quality = render_quality
+        # Renderers (each with its own OpenGL context) are made on first use, in the process
+        # that renders: an env built in a parent and used in a forked worker (Gymnasium's
+        # async vector env) must not inherit a context.
         self._viewpoint: CameraView | None = None
         self._overview: CameraView | None = None
-        if self.obs_type != "state":
-            self._viewpoint = CameraView(
-                m, scene.CAMERA_NAME, self.width, self.height, render_quality
-            )
 
         self._warnings = np.zeros(mujoco.mjtWarning.mjNWARNING.value, dtype=np.int64)
         self._broken: str | None = None
@@ -231,6 +230,14 @@ class MVSEnv(gym.Env[dict, np.ndarray]):
             )
         return self._overview.render(self.data)
 
+    def render_viewpoint(self) -> np.ndarray:
+        """The arm camera's image of the current state, width x height (the pixel obs)."""
+        if self._viewpoint is None:
+            self._viewpoint = CameraView(
+                self.model, scene.CAMERA_NAME, self.width, self.height, self.render_quality
+            )
+        return self._viewpoint.render(self.data)
+
     def close(self) -> None:
         for view in (self._viewpoint, self._overview):
             if view is not None:
@@ -318,8 +325,8 @@ class MVSEnv(gym.Env[dict, np.ndarray]):
 
     def _observation(self) -> dict:
         obs: dict[str, Any] = {}
-        if self._viewpoint is not None:
-            obs["pixels"] = {scene.CAMERA_NAME: self._viewpoint.render(self.data)}
+        if self.obs_type != "state":
+            obs["pixels"] = {scene.CAMERA_NAME: self.render_viewpoint()}
         if self.obs_type != "pixels":
             obs["agent_pos"] = AGENT_POS.to_normalised(self.agent_pos_physical()).astype(np.float32)
         if self.obs_type == "state":

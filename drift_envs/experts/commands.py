@@ -7,8 +7,15 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from drift_envs.errors import InvalidArgumentError
 from drift_envs.ik import IKBackend, IKTargets, make_ik_backend
-from drift_envs.rotations import CAMERA_FORWARD, GRIPPER_DOWN, level_look_at, relative_euler
+from drift_envs.rotations import (
+    CAMERA_FORWARD,
+    GRIPPER_DOWN,
+    from_relative_euler,
+    level_look_at,
+    relative_euler,
+)
 
 if TYPE_CHECKING:
     from drift_envs.mvs_env import MVSEnv
@@ -52,26 +59,24 @@ def command_to_action(
     if layout.name == "reduced_ee":
         physical = np.concatenate([command.tcp_pos, command.euler(), command.camera_pos, [opening]])
     elif layout.name == "ee":
-        look_at = command.tcp_pos + _tcp_rotation(command) @ env.look_at_offset
+        look_at = (
+            command.tcp_pos
+            + from_relative_euler(command.euler(), GRIPPER_DOWN) @ env.look_at_offset
+        )
         cam_euler = relative_euler(level_look_at(command.camera_pos, look_at), CAMERA_FORWARD)
         physical = np.concatenate(
             [command.tcp_pos, command.euler(), command.camera_pos, cam_euler, [opening]]
         )
     else:
         if joint_ik is None:
-            raise ValueError("a joint-space expert needs its own IK (make_joint_ik)")
+            raise InvalidArgumentError("a joint-space expert needs its own IK (make_joint_ik)")
         if np.max(np.abs(joint_ik.q - env.robot_q())) > 0.1:
             joint_ik.reset(env.robot_q())  # the arm went elsewhere: take over from there
         targets = IKTargets(
             tcp_pos=command.tcp_pos,
-            tcp_rot=_tcp_rotation(command),
+            tcp_rot=from_relative_euler(command.euler(), GRIPPER_DOWN),
             camera_pos=command.camera_pos,
             opening=opening,
         )
         physical = np.concatenate([joint_ik.solve(targets), [opening]])
     return np.clip(layout.to_normalised(physical), -1.0, 1.0).astype(np.float32)
-
-
-def _tcp_rotation(command: ExpertCommand) -> np.ndarray:
-    c, s = np.cos(command.yaw), np.sin(command.yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ GRIPPER_DOWN

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -204,32 +204,6 @@ class PickPlaceEnv(MVSEnv):
     - v0: first version.
     """
 
-    def __init__(
-        self,
-        *,
-        obs_type: str = "pixels_agent_pos",
-        action_space: str = "reduced_ee",
-        width: int = 96,
-        height: int = 96,
-        render_mode: str | None = None,
-        render_width: int = 640,
-        render_height: int = 480,
-        render_quality: str = "fast",
-        reward_type: str = "sparse",
-        ik_backend: str = "mink",
-        look_at_offset: Sequence[float] = (0.0, 0.0, 0.0),
-    ):
-        super().__init__(
-            PickPlaceTask(),
-            obs_type=obs_type,
-            action_space=action_space,
-            width=width,
-            height=height,
-            render_mode=render_mode,
-            render_width=render_width,
-            render_height=render_height,
-            render_quality=render_quality,
-            reward_type=reward_type,
-            ik_backend=ik_backend,
-            look_at_offset=look_at_offset,
-        )
+    def __init__(self, **kwargs: Any):
+        """Keywords as in the table above (see :class:`drift_envs.mvs_env.MVSEnv`)."""
+        super().__init__(PickPlaceTask(), **kwargs)

@@ -133,7 +133,7 @@ def test_first_observation_shows_the_reset_state():
     # ... while the model's default configuration (arms straight) looks entirely different.
     env.data.qpos[:] = env.model.qpos0
     mujoco.mj_forward(env.model, env.data)
-    default = env._viewpoint.render(env.data).astype(int)
+    default = env.render_viewpoint().astype(int)
     assert np.abs(default - first).mean() > 20.0
     env.close()
 

@@ -77,30 +77,29 @@ def test_takes_over_after_a_learner_wandered_off():
     assert all(results)
 
 
-def test_takes_over_with_the_cube_already_grasped():
-    """A fresh expert (no memory) given a state where the cube is held mid-air."""
-    env = PickPlaceEnv(obs_type="state")
-    first = drift_envs.make_expert(env)
-    env.reset(seed=4)
-    first.reset()
-    for _ in range(300):
-        env.step(first.act())
-        if first.grasped() and env.task.cube_pos(env.data)[2] > 0.06:
-            break
-    assert first.grasped()
-    fresh = drift_envs.make_expert(env)
-    assert _finish(env, fresh, 300)
-
-
-def test_recovers_when_the_cube_is_dropped_elsewhere():
+def _expert_lifts_the_cube(seed: int):
+    """An env and its expert, run until the expert holds the cube above the floor."""
     env = PickPlaceEnv(obs_type="state")
     expert = drift_envs.make_expert(env)
-    env.reset(seed=5)
+    env.reset(seed=seed)
     expert.reset()
     for _ in range(300):
         env.step(expert.act())
         if expert.grasped() and env.task.cube_pos(env.data)[2] > 0.06:
             break
+    assert expert.grasped()
+    return env, expert
+
+
+def test_takes_over_with_the_cube_already_grasped():
+    """A fresh expert (no memory) given a state where the cube is held mid-air."""
+    env, _ = _expert_lifts_the_cube(seed=4)
+    fresh = drift_envs.make_expert(env)
+    assert _finish(env, fresh, 300)
+
+
+def test_recovers_when_the_cube_is_dropped_elsewhere():
+    env, expert = _expert_lifts_the_cube(seed=5)
     # Knock the cube out of the hand: put it somewhere else on the floor, turned.
     env.task.place_cube(env.data, np.array([0.55, -0.15, 0.025]), yaw=0.6)
     assert _finish(env, expert, 500)
