@@ -8,7 +8,7 @@ from mink import Configuration, Task
 from mink.exceptions import TaskDefinitionError
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.array(
         [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
     )
@@ -89,7 +89,7 @@ class LevelTask(Task):
         norm_sq = s * s + c * c
         if norm_sq < 1e-6:  # gaze along the up axis: roll undefined
             return np.zeros(1), np.zeros((1, model.nv))
-        direction = (c * _cross(x_axis, self.up) - s * _cross(y_axis, self.up)) / norm_sq
+        direction = (c * cross3(x_axis, self.up) - s * cross3(y_axis, self.up)) / norm_sq
         return np.array([np.arctan2(s, c)]), (direction @ jac_rot)[None, :]
 
     def compute_error(self, configuration: Configuration) -> np.ndarray:

@@ -10,29 +10,21 @@ import numpy as np
 from mink.limits.collision_avoidance_limit import compute_contact_normal_jacobian
 
 from drift_envs import scene
-from drift_envs.errors import InvalidArgumentError
-from drift_envs.ik.backend import IKBackend
+from drift_envs.ik.backend import (
+    CAMERA_ORIENTATION_COST,
+    DAMPING,
+    JOINT_LIMIT_MARGIN,
+    LEVEL_COST,
+    LM_DAMPING,
+    LOOK_AT_COST,
+    RAIL_POSTURE_SHARE,
+    TCP_ORIENTATION_COST,
+    IKBackend,
+    collision_groups,
+    joint_speeds,
+)
 from drift_envs.ik.level_task import LevelTask
 from drift_envs.ik.targets import IKTargets
-
-# Joint speed limits: the xArm7's rated 180 deg/s for the arm joints; rails 0.6 m/s.
-ARM_SPEED = np.pi
-RAIL_SPEED = 0.6
-# How far ahead along its way to the target the look-at point is taken (m): about one step of
-# a fast (1 m/s) gripper.
-LOOK_AHEAD = 0.02
-RAIL_POSTURE_SHARE = 10.0
-# Tikhonov damping of every QP (added to the Hessian's diagonal): near a singular arm (a
-# stretched elbow, aligned wrist axes) millimetre errors otherwise ask for velocity-limited
-# joint swings that flip sign every step.
-DAMPING = 1e-4
-
-
-def _subtree_geoms(model: mujoco.MjModel, body: str, colliding: bool = True) -> list[int]:
-    ids = mink.get_subtree_geom_ids(model, model.body(body).id)
-    if colliding:
-        ids = [g for g in ids if model.geom_contype[g] or model.geom_conaffinity[g]]
-    return ids
 
 
 class _CollisionLimit(mink.CollisionAvoidanceLimit):
@@ -79,21 +71,15 @@ class _CollisionLimit(mink.CollisionAvoidanceLimit):
 class MinkIK(IKBackend):
     """Differential IK with mink over the whole robot model (two rails, two arms, fingers).
 
-    Tasks, all in one QP: a frame task on the gripper TCP; on the camera a position task, a
+    Tasks, all in one QP: a frame task on the gripper TCP; on the camera a position task (a
+    frame task whose target keeps the current rotation, so its error is the position alone), a
     ``LookAtTask`` (optical axis through the look-at point) and a :class:`LevelTask` (image x
     axis horizontal), or a full frame task when an orientation is given; a small posture task.
     Limits: joint ranges, joint and rail speeds, and collision avoidance between the two arms
-    and between each arm and the floor. QP solver: daqp.
+    and between each arm and the floor. The fingers are set from the opening and frozen in the
+    QP. QP solver: daqp.
 
-    Args:
-        model: the robot model (:func:`drift_envs.scene.build_robot_spec`, compiled).
-        posture: preferred joint vector (16,) the posture task pulls towards.
-        look_at_offset: the default look-at point, in the TCP frame (m).
-        dt: control period (s); velocity limits bound each step to ``speed * dt``.
-        iterations: QP solves per :meth:`solve` call (each over ``dt / iterations``).
-        posture_cost: weight of the posture task on the arm joints, relative to the TCP
-            position task. The rails get ten times that, so a carriage moves when the arm's
-            reach needs it and otherwise stays put.
+    Args: those of :class:`IKBackend`.
     """
 
     def __init__(
@@ -106,51 +92,54 @@ class MinkIK(IKBackend):
         iterations: int = 1,
         posture_cost: float = 1e-2,
     ):
-        if not isinstance(model, mujoco.MjModel):
-            raise InvalidArgumentError(
-                f"model must be a mujoco.MjModel, got {type(model).__name__}"
-            )
+        super().__init__(
+            model,
+            posture,
+            look_at_offset=look_at_offset,
+            dt=dt,
+            iterations=iterations,
+            posture_cost=posture_cost,
+        )
         posture = np.asarray(posture, dtype=float)
-        if posture.shape != (len(scene.ROBOT_JOINTS),) or not np.all(np.isfinite(posture)):
-            raise InvalidArgumentError(
-                f"posture must be a finite ({len(scene.ROBOT_JOINTS)},) vector, "
-                f"got shape {posture.shape}"
-            )
-        offset = np.asarray(look_at_offset, dtype=float)
-        if offset.shape != (3,) or not np.all(np.isfinite(offset)):
-            raise InvalidArgumentError(
-                f"look_at_offset must be 3 finite numbers, got {look_at_offset!r}"
-            )
-        if not (dt > 0 and np.isfinite(dt)):
-            raise InvalidArgumentError(f"dt must be positive, got {dt}")
-        if not (isinstance(iterations, int) and iterations >= 1):
-            raise InvalidArgumentError(f"iterations must be an int >= 1, got {iterations!r}")
-        if not posture_cost >= 0:
-            raise InvalidArgumentError(f"posture_cost must be >= 0, got {posture_cost}")
-
-        self.model = model
-        self.look_at_offset = offset
-        self.dt = float(dt)
-        self.iterations = iterations
-        self.look_ahead = LOOK_AHEAD
         self.configuration = mink.Configuration(model)
         self._q_idx = scene.joint_qpos_indices(model, scene.ROBOT_JOINTS)
         self._finger_idx = scene.joint_qpos_indices(model, scene.FINGER_JOINTS)
+        # The fingers are set from the opening, never solved for: frozen in the QP, or the
+        # collision limits could be met by moving fingers that then snap back.
+        self._freeze_fingers = mink.DofFreezingTask(
+            model, dof_indices=scene.joint_dof_indices(model, scene.FINGER_JOINTS).tolist()
+        )
         self._tcp_id = model.site(scene.TCP_SITE).id
-        self.failures = 0  # QP solves that returned no solution (the step was skipped)
+        self._camera_id = model.site(scene.CAMERA_SITE).id
 
         self.tcp_task = mink.FrameTask(
-            scene.TCP_SITE, "site", position_cost=1.0, orientation_cost=0.5, lm_damping=1.0
+            scene.TCP_SITE,
+            "site",
+            position_cost=1.0,
+            orientation_cost=TCP_ORIENTATION_COST,
+            lm_damping=LM_DAMPING,
         )
         self.camera_position_task = mink.FrameTask(
-            scene.CAMERA_SITE, "site", position_cost=1.0, orientation_cost=0.0, lm_damping=1.0
+            scene.CAMERA_SITE,
+            "site",
+            position_cost=1.0,
+            orientation_cost=0.0,
+            lm_damping=LM_DAMPING,
         )
         self.look_at_task = mink.LookAtTask(
-            scene.CAMERA_SITE, "site", axis=(0.0, 0.0, -1.0), cost=0.5, lm_damping=1.0
+            scene.CAMERA_SITE,
+            "site",
+            axis=(0.0, 0.0, -1.0),
+            cost=LOOK_AT_COST,
+            lm_damping=LM_DAMPING,
         )
-        self.level_task = LevelTask(scene.CAMERA_SITE, "site", cost=0.5)
+        self.level_task = LevelTask(scene.CAMERA_SITE, "site", cost=LEVEL_COST)
         self.camera_pose_task = mink.FrameTask(
-            scene.CAMERA_SITE, "site", position_cost=1.0, orientation_cost=0.5, lm_damping=1.0
+            scene.CAMERA_SITE,
+            "site",
+            position_cost=1.0,
+            orientation_cost=CAMERA_ORIENTATION_COST,
+            lm_damping=LM_DAMPING,
         )
         cost = np.full(model.nv, posture_cost)
         rails = scene.joint_dof_indices(model, scene.ROBOT_JOINTS[:2])
@@ -158,34 +147,22 @@ class MinkIK(IKBackend):
         self.posture_task = mink.PostureTask(model, cost=cost)
         self.set_posture(posture)
 
-        gripper_geoms = _subtree_geoms(model, scene.GRIPPER_ARM + "link2")
-        camera_geoms = _subtree_geoms(model, scene.CAMERA_ARM + "link2")
-        low_gripper = _subtree_geoms(model, scene.GRIPPER_ARM + "link4")
-        low_camera = _subtree_geoms(model, scene.CAMERA_ARM + "link4")
-        floor = [model.geom(scene.FLOOR_GEOM).id]
         self._collision_limits = [
             _CollisionLimit(
                 model,
-                [(gripper_geoms, camera_geoms)],
-                minimum_distance_from_collisions=0.03,
-                collision_detection_distance=0.1,
-            ),
-            _CollisionLimit(
-                model,
-                [(low_gripper + low_camera, floor)],
-                minimum_distance_from_collisions=0.002,
-                collision_detection_distance=0.05,
-            ),
+                [(list(group.geoms_a), list(group.geoms_b))],
+                minimum_distance_from_collisions=group.minimum_distance,
+                collision_detection_distance=group.detection_distance,
+            )
+            for group in collision_groups(model)
         ]
+        joint_limit = mink.ConfigurationLimit(model, min_distance_from_limits=JOINT_LIMIT_MARGIN)
+        # Frozen fingers sit anywhere in their range, the margin included (open = at the end).
+        joint_limit.lower[self._finger_idx] = -mujoco.mjMAXVAL
+        joint_limit.upper[self._finger_idx] = mujoco.mjMAXVAL
         self.limits: list[mink.Limit] = [
-            mink.ConfigurationLimit(model, min_distance_from_limits=0.005),
-            mink.VelocityLimit(
-                model,
-                {
-                    name: (RAIL_SPEED if name.endswith("rail") else ARM_SPEED)
-                    for name in scene.ROBOT_JOINTS
-                },
-            ),
+            joint_limit,
+            mink.VelocityLimit(model, joint_speeds()),
             *self._collision_limits,
         ]
         self.reset(posture)
@@ -206,26 +183,17 @@ class MinkIK(IKBackend):
         return self.configuration.data.qpos[self._q_idx].copy()
 
     def look_at_point(self, tcp_target: np.ndarray | None = None) -> np.ndarray:
-        """The default look-at point (world frame): ``look_at_offset`` in the TCP frame.
-
-        With ``tcp_target`` the TCP is taken where this step will move it: towards the target
-        by at most ``LOOK_AHEAD`` (the camera and gripper move in the same QP, so aiming at
-        the TCP's start of step would leave the camera one step behind a moving gripper).
-        """
+        """The default look-at point (world frame): ``look_at_offset`` in the TCP frame,
+        with the TCP taken where this step moves it when ``tcp_target`` is given."""
         data = self.configuration.data
-        tcp = data.site_xpos[self._tcp_id]
-        if tcp_target is not None:
-            ahead = np.asarray(tcp_target) - tcp
-            dist = float(np.linalg.norm(ahead))
-            tcp = tcp + (ahead if dist <= self.look_ahead else ahead * (self.look_ahead / dist))
-        return tcp + data.site_xmat[self._tcp_id].reshape(3, 3) @ self.look_at_offset
+        rot = data.site_xmat[self._tcp_id].reshape(3, 3)
+        return self._look_at_from(data.site_xpos[self._tcp_id], rot, tcp_target)
 
     def solve(self, targets: IKTargets) -> np.ndarray:
         data = self.configuration.data
         data.qpos[self._finger_idx] = 0.5 * float(targets.opening)
         self.tcp_task.set_target(_se3(targets.tcp_rot, targets.tcp_pos))
         if targets.camera_rot is None:
-            self.camera_position_task.set_target(_se3(np.eye(3), targets.camera_pos))
             tasks = [
                 self.tcp_task,
                 self.camera_position_task,
@@ -245,12 +213,18 @@ class MinkIK(IKBackend):
                     else targets.look_at
                 )
                 self.look_at_task.set_target(point)
+                self.camera_position_task.set_target(
+                    _se3(self._camera_rotation(), targets.camera_pos)
+                )
             velocity = self._solve_qp(tasks, dt)
             if velocity is None:
                 self.failures += 1
                 break
             self.configuration.integrate_inplace(velocity, dt)
         return self.q
+
+    def _camera_rotation(self) -> np.ndarray:
+        return self.configuration.data.site_xmat[self._camera_id].reshape(3, 3).copy()
 
     def _solve_qp(self, tasks: list, dt: float) -> np.ndarray | None:
         """One QP; if pushing colliding pairs apart is infeasible, retry without the push."""
@@ -259,7 +233,13 @@ class MinkIK(IKBackend):
                 limit.push_back = push_back
             try:
                 velocity = mink.solve_ik(
-                    self.configuration, tasks, dt, "daqp", damping=DAMPING, limits=self.limits
+                    self.configuration,
+                    tasks,
+                    dt,
+                    "daqp",
+                    damping=DAMPING,
+                    limits=self.limits,
+                    constraints=[self._freeze_fingers],
                 )
             except mink.NoSolutionFound:
                 continue

@@ -23,3 +23,11 @@ def reduced_action(
     cam = env.camera_pose()[0] if camera is None else np.asarray(camera)
     physical = np.concatenate([tcp, euler, cam, [opening]])
     return env.action_layout.to_normalised(physical).astype(np.float32)
+
+
+def reachable_targets(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A random reachable reduced_ee target: TCP position, gripper Euler angles, camera."""
+    tcp = rng.uniform([0.3, -0.2, 0.08], [0.6, 0.2, 0.35])
+    euler = rng.uniform([-0.3, -0.3, -1.0], [0.3, 0.3, 1.0])
+    camera = rng.uniform([0.65, -0.4, 0.35], [0.85, 0.1, 0.6])
+    return tcp, euler, camera

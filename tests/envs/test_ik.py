@@ -19,7 +19,7 @@ from drift_envs.rotations import (
 )
 from drift_envs.tasks.base import READY_POSTURE
 from drift_envs.tasks.pick_place import PickPlaceEnv
-from tests.envs.helpers import reduced_action
+from tests.envs.helpers import reachable_targets, reduced_action
 
 
 def _rotation_error_deg(a: np.ndarray, b: np.ndarray) -> float:
@@ -96,9 +96,7 @@ def test_reachable_targets_are_reached_within_5mm_and_2deg(state_env):
     env.reset(seed=0)
     rng = np.random.default_rng(2)
     for _ in range(6):
-        tcp = rng.uniform([0.3, -0.2, 0.08], [0.6, 0.2, 0.35])
-        euler = rng.uniform([-0.3, -0.3, -1.0], [0.3, 0.3, 1.0])
-        camera = rng.uniform([0.65, -0.4, 0.35], [0.85, 0.1, 0.6])
+        tcp, euler, camera = reachable_targets(rng)
         action = reduced_action(env, tcp, euler, camera)
         for _ in range(60):
             env.step(action)
@@ -173,6 +171,17 @@ def _reachable_distances(env: PickPlaceEnv, target: np.ndarray, n: int) -> float
     return best
 
 
+def _solution_data(env: PickPlaceEnv, opening: float) -> mujoco.MjData:
+    """The robot model posed at the IK's current solution (any backend), fingers at
+    ``opening``."""
+    model = env.robot_model
+    data = mujoco.MjData(model)
+    data.qpos[scene.joint_qpos_indices(model, scene.ROBOT_JOINTS)] = env.ik.q
+    data.qpos[scene.joint_qpos_indices(model, scene.FINGER_JOINTS)] = 0.5 * opening
+    mujoco.mj_kinematics(model, data)
+    return data
+
+
 def test_unreachable_target_gives_the_closest_reachable_pose(state_env):
     env = state_env
     env.reset(seed=0)
@@ -184,7 +193,7 @@ def test_unreachable_target_gives_the_closest_reachable_pose(state_env):
     for _ in range(150):
         q = ik.solve(targets)
         assert np.all(np.isfinite(q))
-        distances.append(np.linalg.norm(ik.configuration.data.site_xpos[tcp] - target))
+        distances.append(np.linalg.norm(_solution_data(env, 0.085).site_xpos[tcp] - target))
     ranges = scene.joint_ranges(env.robot_model, scene.ROBOT_JOINTS)
     assert np.all(q >= ranges[:, 0] - 1e-3) and np.all(q <= ranges[:, 1] + 1e-3)
     assert distances[-1] < distances[0] - 0.5
@@ -216,19 +225,27 @@ def _arm_geoms(model, role: str) -> list[int]:
     return [g for g in ids if model.geom_contype[g]]
 
 
+def _arm_gap(model: mujoco.MjModel, data: mujoco.MjData) -> float:
+    return _min_distance(
+        model, data, _arm_geoms(model, scene.GRIPPER_ARM), _arm_geoms(model, scene.CAMERA_ARM)
+    )
+
+
 def test_arms_keep_apart_when_the_gripper_is_sent_into_the_camera(state_env):
+    """The IK keeps 0.03 m between the arms, up to the creep of its linearised distances
+    (about 2 mm here: the camera swings fast to look at a point centimetres away); the
+    servos follow it within a few millimetres."""
     env = state_env
     env.reset(seed=0)
     camera = np.array([0.7, -0.1, 0.35])
     for _ in range(60):
         env.step(reduced_action(env, np.array([0.45, 0.0, 0.3]), camera=camera))
+    solution_gaps = []
     for _ in range(80):  # now aim the TCP at the camera itself
         env.step(reduced_action(env, camera, camera=camera))
-    model, data = env.model, env.data
-    gap = _min_distance(
-        model, data, _arm_geoms(model, scene.GRIPPER_ARM), _arm_geoms(model, scene.CAMERA_ARM)
-    )
-    assert gap > 0.025  # the IK keeps 0.03 m; the servos follow within a few mm
+        solution_gaps.append(_arm_gap(env.robot_model, _solution_data(env, 0.085)))
+    assert min(solution_gaps) > 0.025
+    assert _arm_gap(env.model, env.data) > 0.02
     assert np.linalg.norm(env.tcp_pose()[0] - camera) < 0.1  # the arms did meet
 
 
@@ -238,9 +255,29 @@ def test_gripper_stops_at_the_floor(state_env):
     env.task.place_cube(env.data, np.array([0.2, 0.4, 0.025]))  # out of the way
     for _ in range(80):
         env.step(reduced_action(env, np.array([0.45, -0.2, -0.05]), opening=0.0))
-    for model, data in ((env.model, env.data), (env.robot_model, env.ik.configuration.data)):
+    for model, data in ((env.model, env.data), (env.robot_model, _solution_data(env, 0.0))):
         pads = [model.geom(n).id for n in scene.PAD_GEOMS]
         floor = [model.geom(scene.FLOOR_GEOM).id]
         # Physics and the IK's own solution: the pads stop at the floor, not 7 cm below it.
         assert _min_distance(model, data, pads, floor) > -0.001
     assert env.tcp_pose()[0][2] > 0.018  # the pads reach 0.02 below the TCP
+
+
+def test_a_tilted_grasp_at_the_floor_keeps_the_fingers_above_it(robot_model):
+    """The fingers are set from the opening, not solved for: the floor limit must be met by
+    the arm with the fingers where the opening puts them (16-20 mm into the floor when the
+    QP could move them instead)."""
+    ik = make_ik_backend("mink", robot_model, posture=READY_POSTURE)
+    data = mujoco.MjData(robot_model)
+    fingers = [robot_model.geom(scene.GRIPPER_ARM + n).id for n in ("left_pad", "right_pad")]
+    fingers += [robot_model.geom(scene.GRIPPER_ARM + n).id for n in ("left_link", "right_link")]
+    floor = [robot_model.geom(scene.FLOOR_GEOM).id]
+    for tilt in ([0.3, -0.35, 0.5], [-0.4, 0.3, 0.0]):
+        rot = from_relative_euler(np.array(tilt), GRIPPER_DOWN)
+        targets = IKTargets(
+            np.array([0.5, 0.1, 0.02]), rot, np.array([0.8, -0.2, 0.5]), opening=0.085
+        )
+        data.qpos[scene.joint_qpos_indices(robot_model, scene.ROBOT_JOINTS)] = ik.settle(targets)
+        data.qpos[scene.joint_qpos_indices(robot_model, scene.FINGER_JOINTS)] = 0.0425
+        mujoco.mj_kinematics(robot_model, data)
+        assert _min_distance(robot_model, data, fingers, floor) > 0.0015  # the IK keeps 0.002
