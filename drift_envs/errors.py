@@ -19,6 +19,10 @@ class InvalidActionError(DriftEnvError, ValueError):
     """An action passed to ``step`` has the wrong shape or type, or is not finite."""
 
 
+class MissingDependencyError(DriftEnvError, ImportError):
+    """An optional dependency (an extra of the package) is needed but not installed."""
+
+
 class SimulationUnstableError(DriftEnvError, RuntimeError):
     """MuJoCo raised a warning (diverging accelerations, full contact buffer, ...).
 

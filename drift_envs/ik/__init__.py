@@ -10,7 +10,7 @@ from drift_envs.errors import InvalidArgumentError
 from drift_envs.ik.backend import IKBackend
 from drift_envs.ik.targets import IKTargets
 
-IK_BACKENDS = ("mink",)
+IK_BACKENDS = ("mink", "placo")
 
 __all__ = ["IK_BACKENDS", "IKBackend", "IKTargets", "make_ik_backend"]
 
@@ -21,4 +21,8 @@ def make_ik_backend(name: str, model: mujoco.MjModel, **kwargs: Any) -> IKBacken
         from drift_envs.ik.mink_backend import MinkIK
 
         return MinkIK(model, **kwargs)
+    if name == "placo":  # needs the optional extra: pip install "drift[placo]"
+        from drift_envs.ik.placo_backend import PlacoIK
+
+        return PlacoIK(model, **kwargs)
     raise InvalidArgumentError(f"ik_backend must be one of {IK_BACKENDS}, got {name!r}")

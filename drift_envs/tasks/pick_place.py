@@ -196,7 +196,7 @@ class PickPlaceEnv(MVSEnv):
     | render_width/height | 640, 480          | size of ``render()`` frames                     |
     | render_quality   | "fast"               | "pretty" adds shadows and 4x multisampling      |
     | reward_type      | "sparse"             | "sparse" or "dense"                             |
-    | ik_backend       | "mink"               | the IK backend                                  |
+    | ik_backend       | "mink"               | "mink" or "placo" (needs the extra ``placo``)   |
     | look_at_offset   | (0, 0, 0)            | look-at point in the TCP frame (m)              |
 
     ## Version history

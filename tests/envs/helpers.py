@@ -1,10 +1,20 @@
-"""Helpers for the environment tests (actions from physical targets)."""
+"""Helpers for the environment tests (envs per IK backend, actions from physical targets)."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from drift_envs.tasks.pick_place import PickPlaceEnv
+
+IK_BACKENDS = ("mink", "placo")
+
+
+def make_env(ik_backend: str = "mink", **kwargs) -> PickPlaceEnv:
+    """A state-observation env with the IK backend (placo: skipped without the extra)."""
+    if ik_backend == "placo":
+        pytest.importorskip("placo")
+    return PickPlaceEnv(obs_type="state", ik_backend=ik_backend, **kwargs)
 
 
 def hold_action(env: PickPlaceEnv) -> np.ndarray:

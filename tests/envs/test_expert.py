@@ -9,6 +9,7 @@ import pytest
 import drift_envs
 from drift_envs.errors import InvalidArgumentError
 from drift_envs.tasks.pick_place import PickPlaceEnv
+from tests.envs.helpers import IK_BACKENDS
 
 
 def _finish(env: gym.Env, expert, limit: int = 500) -> bool:
@@ -20,8 +21,12 @@ def _finish(env: gym.Env, expert, limit: int = 500) -> bool:
     return False
 
 
-def _success_rate(action_space: str, seeds: range) -> float:
-    env = gym.make("DriftMVS-PickPlace-v0", obs_type="state", action_space=action_space)
+def _success_rate(action_space: str, seeds: range, ik_backend: str = "mink") -> float:
+    if ik_backend == "placo":
+        pytest.importorskip("placo")
+    env = gym.make(
+        "DriftMVS-PickPlace-v0", obs_type="state", action_space=action_space, ik_backend=ik_backend
+    )
     expert = drift_envs.make_expert(env)
     successes = []
     for seed in seeds:
@@ -33,9 +38,10 @@ def _success_rate(action_space: str, seeds: range) -> float:
 
 
 @pytest.mark.slow
-def test_expert_succeeds_on_at_least_95_percent_of_seeds_0_to_99():
-    rate = _success_rate("reduced_ee", range(100))
-    print(f"expert success on seeds 0-99: {rate:.2f}")
+@pytest.mark.parametrize("ik_backend", IK_BACKENDS)
+def test_expert_succeeds_on_at_least_95_percent_of_seeds_0_to_99(ik_backend):
+    rate = _success_rate("reduced_ee", range(100), ik_backend)
+    print(f"expert success on seeds 0-99 with {ik_backend}: {rate:.2f}")
     assert rate >= 0.95
 
 

@@ -19,7 +19,7 @@ from drift_envs.rotations import (
 )
 from drift_envs.tasks.base import READY_POSTURE
 from drift_envs.tasks.pick_place import PickPlaceEnv
-from tests.envs.helpers import reachable_targets, reduced_action
+from tests.envs.helpers import IK_BACKENDS, make_env, reachable_targets, reduced_action
 
 
 def _rotation_error_deg(a: np.ndarray, b: np.ndarray) -> float:
@@ -90,9 +90,9 @@ def test_unknown_backend_and_bad_arguments_are_rejected(robot_model):
         make_ik_backend("mink", robot_model, posture=np.zeros(3))
 
 
-def test_reachable_targets_are_reached_within_5mm_and_2deg(state_env):
+def test_reachable_targets_are_reached_within_5mm_and_2deg(backend_env):
     """Physical TCP (after the servos settle) against random reachable pose targets."""
-    env = state_env
+    env = backend_env
     env.reset(seed=0)
     rng = np.random.default_rng(2)
     for _ in range(6):
@@ -118,9 +118,10 @@ def _pixel_error(env: PickPlaceEnv, point: np.ndarray) -> float:
     return float(focal * np.hypot(local[0], local[1]) / -local[2])
 
 
+@pytest.mark.parametrize("backend", IK_BACKENDS)
 @pytest.mark.parametrize("offset", [(0.0, 0.0, 0.0), (0.0, 0.0, -0.08)])
-def test_look_at_point_stays_at_the_image_centre_while_the_gripper_moves(offset):
-    env = PickPlaceEnv(obs_type="state", look_at_offset=offset)  # 96 x 96 image
+def test_look_at_point_stays_at_the_image_centre_while_the_gripper_moves(offset, backend):
+    env = make_env(backend, look_at_offset=offset)  # 96 x 96 image
     env.reset(seed=0)
     errors, level = [], []
     centre = np.array([0.45, 0.0, 0.2])
@@ -143,8 +144,9 @@ def test_look_at_point_stays_at_the_image_centre_while_the_gripper_moves(offset)
     env.close()
 
 
-def test_ee_space_reaches_a_given_camera_orientation():
-    env = PickPlaceEnv(obs_type="state", action_space="ee")
+@pytest.mark.parametrize("backend", IK_BACKENDS)
+def test_ee_space_reaches_a_given_camera_orientation(backend):
+    env = make_env(backend, action_space="ee")
     env.reset(seed=0)
     physical = env.agent_pos_physical()
     cam_euler = np.array([0.0, 0.5, 0.4])  # pitched down, turned
@@ -182,8 +184,8 @@ def _solution_data(env: PickPlaceEnv, opening: float) -> mujoco.MjData:
     return data
 
 
-def test_unreachable_target_gives_the_closest_reachable_pose(state_env):
-    env = state_env
+def test_unreachable_target_gives_the_closest_reachable_pose(backend_env):
+    env = backend_env
     env.reset(seed=0)
     ik = env.ik
     target = np.array([-0.6, -1.2, 0.2])  # far outside reach, away from the camera arm
@@ -202,8 +204,8 @@ def test_unreachable_target_gives_the_closest_reachable_pose(state_env):
     assert distances[-1] <= _reachable_distances(env, target, 20000) + 0.01
 
 
-def test_random_extreme_targets_never_give_nan_or_exceptions(state_env):
-    env = state_env
+def test_random_extreme_targets_never_give_nan_or_exceptions(backend_env):
+    env = backend_env
     env.reset(seed=0)
     rng = np.random.default_rng(4)
     for _ in range(50):
@@ -231,11 +233,11 @@ def _arm_gap(model: mujoco.MjModel, data: mujoco.MjData) -> float:
     )
 
 
-def test_arms_keep_apart_when_the_gripper_is_sent_into_the_camera(state_env):
+def test_arms_keep_apart_when_the_gripper_is_sent_into_the_camera(backend_env):
     """The IK keeps 0.03 m between the arms, up to the creep of its linearised distances
     (about 2 mm here: the camera swings fast to look at a point centimetres away); the
     servos follow it within a few millimetres."""
-    env = state_env
+    env = backend_env
     env.reset(seed=0)
     camera = np.array([0.7, -0.1, 0.35])
     for _ in range(60):
@@ -249,8 +251,8 @@ def test_arms_keep_apart_when_the_gripper_is_sent_into_the_camera(state_env):
     assert np.linalg.norm(env.tcp_pose()[0] - camera) < 0.1  # the arms did meet
 
 
-def test_gripper_stops_at_the_floor(state_env):
-    env = state_env
+def test_gripper_stops_at_the_floor(backend_env):
+    env = backend_env
     env.reset(seed=0)
     env.task.place_cube(env.data, np.array([0.2, 0.4, 0.025]))  # out of the way
     for _ in range(80):
@@ -263,11 +265,14 @@ def test_gripper_stops_at_the_floor(state_env):
     assert env.tcp_pose()[0][2] > 0.018  # the pads reach 0.02 below the TCP
 
 
-def test_a_tilted_grasp_at_the_floor_keeps_the_fingers_above_it(robot_model):
+@pytest.mark.parametrize("backend", IK_BACKENDS)
+def test_a_tilted_grasp_at_the_floor_keeps_the_fingers_above_it(robot_model, backend):
     """The fingers are set from the opening, not solved for: the floor limit must be met by
     the arm with the fingers where the opening puts them (16-20 mm into the floor when the
     QP could move them instead)."""
-    ik = make_ik_backend("mink", robot_model, posture=READY_POSTURE)
+    if backend == "placo":
+        pytest.importorskip("placo")
+    ik = make_ik_backend(backend, robot_model, posture=READY_POSTURE)
     data = mujoco.MjData(robot_model)
     fingers = [robot_model.geom(scene.GRIPPER_ARM + n).id for n in ("left_pad", "right_pad")]
     fingers += [robot_model.geom(scene.GRIPPER_ARM + n).id for n in ("left_link", "right_link")]
