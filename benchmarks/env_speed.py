@@ -1,16 +1,17 @@
-"""Environment step cost against the bare physics of the same model, on one core.
+"""Environment step cost with each IK backend, against the bare physics of the same model.
 
-    python benchmarks/env_speed.py            # about a minute
-    python benchmarks/env_speed.py --rounds 3 --steps 100 --profile
+    python benchmarks/env_speed.py            # under a minute
+    python benchmarks/env_speed.py --rounds 3 --steps 100 --backends mink --profile
 
-For each observation configuration (state only, 96x96 pixels, 640x480 pixels) it times
-``env.step`` (IK, 20 physics steps, observation, success test) on a replay of a recorded
-expert episode, and the bare physics of the same episode: the same model, the recorded servo
-targets, 20 ``mj_step`` calls per control step. The two are
-interleaved round by round (the machines are shared and noisy), single-threaded and pinned
-to one CPU core; it prints medians over the rounds and the ratio to the bare physics. A
-breakdown shows where a state-only step's time goes: the IK solve (QP iterations, collision
-rows), the physics, the observation and rendering.
+For each observation configuration (state only, 96x96 pixels, 640x480 pixels) and each IK
+backend (mink, and placo when its extra is installed) it times ``env.step`` (IK, 20 physics
+steps, observation, success test) on a replay of a recorded expert episode, and the bare
+physics of the same episode: the same model, the recorded servo targets, 20 ``mj_step`` calls
+per control step. All are interleaved round by round (the machines are shared and noisy),
+single-threaded and pinned to one CPU core; it prints medians over the rounds, the ratio of
+the backends and the ratio to the bare physics. A breakdown shows where a state-only step's
+time goes: the IK solve (QP iterations, collision rows), the physics, the observation and
+rendering.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import drift_envs  # noqa: E402  (first: it picks the headless GL backend before
 
 # isort: split
 import argparse  # noqa: E402
+import importlib.util  # noqa: E402
 import statistics  # noqa: E402
 import time  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
@@ -43,11 +45,23 @@ CONFIGS = {
 GOALS = {"state": 500.0, "pixels 96x96": 200.0}  # steps per second (issue 2)
 
 
+BACKENDS = ("mink", "placo")
+
+
 @dataclass
 class Args:
     rounds: int = 7
     steps: int = 150
     profile: bool = False
+    backends: tuple[str, ...] = BACKENDS
+
+
+def available_backends(wanted: tuple[str, ...]) -> tuple[str, ...]:
+    """The wanted backends whose packages are installed (placo is an optional extra)."""
+    missing = [b for b in wanted if b == "placo" and importlib.util.find_spec("placo") is None]
+    for backend in missing:
+        print(f'{backend}: not installed (pip install "drift[placo]"), left out')
+    return tuple(b for b in wanted if b not in missing)
 
 
 def pin_to_one_core() -> int:
@@ -118,20 +132,13 @@ class BarePhysics:
         return total / n
 
 
-def breakdown(actions: list[np.ndarray], steps: int) -> None:
+def breakdown(actions: list[np.ndarray], steps: int, backend: str) -> None:
     """Where a state-only step's time goes, measured piece by piece on the same replay."""
-    env = PickPlaceEnv(obs_type="state")
+    env = PickPlaceEnv(obs_type="state", ik_backend=backend)
     env.reset(seed=0)
     ik = env.ik
     rows = [0]
     counted = [0]
-    original = type(ik._collision_limits[0]).compute_qp_inequalities
-
-    def counting(self, configuration, dt):  # count active collision rows per QP
-        constraint = original(self, configuration, dt)
-        rows[0] += 0 if constraint.G is None else constraint.G.shape[0]
-        return constraint
-
     kinematics_calls = [0]
     real_kinematics = mujoco.mj_kinematics
 
@@ -141,8 +148,16 @@ def breakdown(actions: list[np.ndarray], steps: int) -> None:
 
     t_ik = t_phys = t_obs = 0.0
     n = min(steps, len(actions))
-    limit_class = type(ik._collision_limits[0])
-    limit_class.compute_qp_inequalities = counting
+    if backend == "mink":  # count the active collision rows per QP
+        limit_class = type(ik._collision_limits[0])
+        original = limit_class.compute_qp_inequalities
+
+        def counting(self, configuration, dt):
+            constraint = original(self, configuration, dt)
+            rows[0] += 0 if constraint.G is None else constraint.G.shape[0]
+            return constraint
+
+        limit_class.compute_qp_inequalities = counting
     mujoco.mj_kinematics = kinematics
     try:
         for action in actions[:n]:
@@ -162,19 +177,32 @@ def breakdown(actions: list[np.ndarray], steps: int) -> None:
             t_obs += time.perf_counter() - start
             counted[0] += 1
     finally:
-        limit_class.compute_qp_inequalities = original
+        if backend == "mink":
+            limit_class.compute_qp_inequalities = original
         mujoco.mj_kinematics = real_kinematics
-    pairs = sum(len(limit.geom_id_pairs) for limit in ik._collision_limits)
-    print(f"\nbreakdown of a state-only step ({n} replayed expert steps, one run):")
+    print(f"\nbreakdown of a state-only step with {backend} ({n} replayed expert steps, one run):")
     print(f"  IK (action -> servo targets): {1e3 * t_ik / n:.3f} ms")
-    print(f"    QP iterations per step: {ik.iterations}; QP size: {env.robot_model.nv} variables")
-    print(
-        f"    collision pairs: {pairs} candidate, {rows[0] / max(counted[0], 1):.1f} active rows"
-        f" per step (the rest culled by bounding spheres)"
-    )
-    print(f"    mj_kinematics calls per step inside the IK: {kinematics_calls[0] / n:.1f}")
+    if backend == "mink":
+        print(f"    QP iterations per step: {ik.iterations}; {env.robot_model.nv} variables")
+        pairs = sum(len(limit.geom_id_pairs) for limit in ik._collision_limits)
+        print(
+            f"    collision pairs: {pairs} candidate, {rows[0] / max(counted[0], 1):.1f} active"
+            f" rows per step (the rest culled by bounding spheres)"
+        )
+        print(f"    mj_kinematics calls per step inside the IK: {kinematics_calls[0] / n:.1f}")
+    else:
+        print(
+            f"    QP iterations per step: {ik.iterations}; {ik.solver.N} variables (the fixed"
+            " free-flyer base and the fingers held by equalities)"
+        )
+        print(f"    collision pairs: {ik.collision_pairs}, all measured by coal every QP")
     print(f"  physics (20 x mj_step):        {1e3 * t_phys / n:.3f} ms")
     print(f"  checks + observation:          {1e3 * t_obs / n:.3f} ms")
+    env.close()
+
+
+def render_costs() -> None:
+    """The viewpoint render alone, at both sizes."""
     for size in ((96, 96), (640, 480)):
         pix = PickPlaceEnv(width=size[0], height=size[1])
         pix.reset(seed=0)
@@ -185,47 +213,78 @@ def breakdown(actions: list[np.ndarray], steps: int) -> None:
         ms = 1e3 * (time.perf_counter() - start) / 50
         print(f"  render {size[0]}x{size[1]} viewpoint: {ms:.3f} ms")
         pix.close()
-    env.close()
 
 
 def main(args: Args) -> dict[str, dict[str, float]]:
     core = pin_to_one_core()
+    backends = available_backends(args.backends)
     print(f"pinned to CPU core {core}; {args.rounds} interleaved rounds of {args.steps} steps")
     actions, controls = record_expert_episode()
-    replays = {name: Replay(PickPlaceEnv(**kw), actions) for name, kw in CONFIGS.items()}
-    bare = {name: BarePhysics(replay.env, controls) for name, replay in replays.items()}
-    env_ms: dict[str, list[float]] = {name: [] for name in CONFIGS}
+    replays = {
+        (name, backend): Replay(PickPlaceEnv(ik_backend=backend, **kw), actions)
+        for name, kw in CONFIGS.items()
+        for backend in backends
+    }
+    bare = {name: BarePhysics(replays[name, backends[0]].env, controls) for name in CONFIGS}
+    env_ms: dict[tuple[str, str], list[float]] = {key: [] for key in replays}
     bare_ms: dict[str, list[float]] = {name: [] for name in CONFIGS}
     for replay in replays.values():  # warm-up: first renders, caches
         replay.time_steps(10)
     for _ in range(args.rounds):
-        for name, replay in replays.items():
-            env_ms[name].append(1e3 * replay.time_steps(args.steps))
+        for name in CONFIGS:
+            for backend in backends:
+                env_ms[name, backend].append(1e3 * replays[name, backend].time_steps(args.steps))
             bare_ms[name].append(1e3 * bare[name].time_steps(args.steps))
 
     results = {}
-    print(
-        f"\n{'observation':<16}{'ms/step':>9}{'steps/s':>9}{'bare ms':>9}{'ratio':>8}{'goal':>10}"
-    )
+    header = f"\n{'observation':<16}"
+    for backend in backends:
+        header += f"{backend + ' ms':>10}{'steps/s':>9}"
+    if len(backends) == 2:
+        header += f"{backends[1] + '/' + backends[0]:>12}"
+    print(header + f"{'bare ms':>9}{'ratio':>8}{'goal':>12}")
     for name in CONFIGS:
-        ms, bare = statistics.median(env_ms[name]), statistics.median(bare_ms[name])
-        ratio = statistics.median(e / b for e, b in zip(env_ms[name], bare_ms[name], strict=True))
+        line = f"{name:<16}"
+        bare_median = statistics.median(bare_ms[name])
+        for backend in backends:
+            ms = statistics.median(env_ms[name, backend])
+            ratio = statistics.median(
+                e / b for e, b in zip(env_ms[name, backend], bare_ms[name], strict=True)
+            )
+            results[f"{name} {backend}"] = {"ms": ms, "bare_ms": bare_median, "ratio": ratio}
+            line += f"{ms:10.3f}{1e3 / ms:9.0f}"
+        if len(backends) == 2:
+            between = statistics.median(
+                p / m
+                for p, m in zip(env_ms[name, backends[1]], env_ms[name, backends[0]], strict=True)
+            )
+            line += f"{between:11.2f}x"
+        worst = max(statistics.median(env_ms[name, backend]) for backend in backends)
+        ratio = max(results[f"{name} {backend}"]["ratio"] for backend in backends)
         goal = GOALS.get(name)
-        verdict = "" if goal is None else f"{goal:.0f}/s {'met' if 1e3 / ms >= goal else 'MISSED'}"
-        print(f"{name:<16}{ms:9.3f}{1e3 / ms:9.0f}{bare:9.3f}{ratio:7.1f}x{verdict:>14}")
-        results[name] = {"ms": ms, "bare_ms": bare, "ratio": ratio}
-    print("(ms/step and bare ms: medians over rounds; ratio: median of per-round ratios)")
+        verdict = (
+            "" if goal is None else f"{goal:.0f}/s {'met' if 1e3 / worst >= goal else 'MISSED'}"
+        )
+        print(line + f"{bare_median:9.3f}{ratio:7.1f}x{verdict:>12}")
+    print(
+        "(ms/step and bare ms: medians over rounds; ratios: medians of per-round ratios; the"
+        " bare-physics ratio and the goal are for the slower backend)"
+    )
     for replay in replays.values():
         replay.env.close()
-    breakdown(actions, args.steps)
+    for backend in backends:
+        breakdown(actions, args.steps, backend)
+    render_costs()
     if args.profile:
         import cProfile
         import pstats
 
-        replay = Replay(PickPlaceEnv(obs_type="state"), actions)
-        profiler = cProfile.Profile()
-        profiler.runcall(replay.time_steps, args.steps)
-        pstats.Stats(profiler).sort_stats("tottime").print_stats(15)
+        for backend in backends:
+            replay = Replay(PickPlaceEnv(obs_type="state", ik_backend=backend), actions)
+            profiler = cProfile.Profile()
+            profiler.runcall(replay.time_steps, args.steps)
+            print(f"\nprofile with {backend}:")
+            pstats.Stats(profiler).sort_stats("tottime").print_stats(15)
     return results
 
 
@@ -234,8 +293,9 @@ def parse_args(argv: list[str] | None = None) -> Args:
     parser.add_argument("--rounds", type=int, default=Args.rounds)
     parser.add_argument("--steps", type=int, default=Args.steps)
     parser.add_argument("--profile", action="store_true")
+    parser.add_argument("--backends", nargs="+", choices=BACKENDS, default=list(BACKENDS))
     ns = parser.parse_args(argv)
-    return Args(ns.rounds, ns.steps, ns.profile)
+    return Args(ns.rounds, ns.steps, ns.profile, tuple(ns.backends))
 
 
 if __name__ == "__main__":
