@@ -94,7 +94,8 @@ class IKBackend(abc.ABC):
     environment sends it to the position servos. A target out of reach gives the closest
     configuration the tasks' weighted least squares allow, never an exception or NaN.
 
-    The constructor checks the arguments every backend takes.
+    The constructor checks the arguments every backend takes, then builds the backend
+    (:meth:`_build`).
 
     Args:
         model: the robot model (:func:`drift_envs.scene.robot_spec`, compiled).
@@ -150,6 +151,11 @@ class IKBackend(abc.ABC):
         self.posture_cost = float(posture_cost)
         self.look_ahead = LOOK_AHEAD
         self.failures = 0
+        self._build(posture)
+
+    @abc.abstractmethod
+    def _build(self, posture: np.ndarray) -> None:
+        """Set up the tasks and limits for ``self.model``; start at ``posture`` (checked)."""
 
     @abc.abstractmethod
     def reset(self, q: np.ndarray) -> None:

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import mink
 import mujoco
 import numpy as np
@@ -82,25 +80,8 @@ class MinkIK(IKBackend):
     Args: those of :class:`IKBackend`.
     """
 
-    def __init__(
-        self,
-        model: mujoco.MjModel,
-        posture: np.ndarray,
-        *,
-        look_at_offset: Sequence[float] = (0.0, 0.0, 0.0),
-        dt: float = 0.02,
-        iterations: int = 1,
-        posture_cost: float = 1e-2,
-    ):
-        super().__init__(
-            model,
-            posture,
-            look_at_offset=look_at_offset,
-            dt=dt,
-            iterations=iterations,
-            posture_cost=posture_cost,
-        )
-        posture = np.asarray(posture, dtype=float)
+    def _build(self, posture: np.ndarray) -> None:
+        model, posture_cost = self.model, self.posture_cost
         self.configuration = mink.Configuration(model)
         self._q_idx = scene.joint_qpos_indices(model, scene.ROBOT_JOINTS)
         self._finger_idx = scene.joint_qpos_indices(model, scene.FINGER_JOINTS)

@@ -9,7 +9,7 @@ import contextlib
 import os
 import sys
 import tempfile
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator
 from pathlib import Path
 
 import mujoco
@@ -120,24 +120,8 @@ class PlacoIK(IKBackend):
     Args: those of :class:`IKBackend`.
     """
 
-    def __init__(
-        self,
-        model: mujoco.MjModel,
-        posture: np.ndarray,
-        *,
-        look_at_offset: Sequence[float] = (0.0, 0.0, 0.0),
-        dt: float = 0.02,
-        iterations: int = 1,
-        posture_cost: float = 1e-2,
-    ):
-        super().__init__(
-            model,
-            posture,
-            look_at_offset=look_at_offset,
-            dt=dt,
-            iterations=iterations,
-            posture_cost=posture_cost,
-        )
+    def _build(self, posture: np.ndarray) -> None:
+        model = self.model
         self.robot = load_robot(model)
         robot = self.robot
         self._q_idx = np.array([robot.get_joint_offset(n) for n in scene.ROBOT_JOINTS])
