@@ -54,9 +54,14 @@ SOFT_COLLISION_WEIGHT = 1e3
 
 @contextlib.contextmanager
 def _quiet_stdout() -> Iterator[None]:
-    """Silence the C++ side's "Loading model" line (written to the process's stdout)."""
+    """Silence the C++ side's "Loading model" line (written to the process's stdout, file
+    descriptor 1); without a usable descriptor 1 there is nothing to silence."""
     sys.stdout.flush()
-    saved = os.dup(1)
+    try:
+        saved = os.dup(1)
+    except OSError:
+        yield
+        return
     try:
         with open(os.devnull, "w") as devnull:
             os.dup2(devnull.fileno(), 1)
