@@ -1,3 +1,69 @@
-"""DRIFT rank modulation for PyTorch Conv1d U-Nets, rank schedulers and DRIFT-DAgger."""
+"""DRIFT rank modulation for PyTorch Conv1d U-Nets, rank schedulers and DRIFT-DAgger.
+
+import drift_policy
+model = drift_policy.modulate(unet)            # every Conv1d becomes rank-modulated
+drift_policy.max_rank(model)                   # largest per-layer full rank
+drift_policy.set_rank(model, 256, optimizer=opt)   # re-split; the optimizer follows
+plain = drift_policy.demodulate(model)         # ordinary layers, same outputs
+"""
+
+from drift_policy.exceptions import (
+    AlreadyModulatedError,
+    DriftPolicyError,
+    ExcludePatternError,
+    InvalidRankError,
+    NoModulatedLayerError,
+    OptimizerStateError,
+    PolicyInputError,
+    ScheduleError,
+    UnsupportedLayerError,
+)
+from drift_policy.lora import LoRALayer, inject_lora, lora_layers, merge_lora, set_lora_rank
+from drift_policy.modulation import (
+    RankModulated,
+    Resplit,
+    demodulate,
+    max_rank,
+    modulate,
+    modulated_layers,
+    ranks,
+    reorthonormalize,
+    set_compute_path,
+    set_rank,
+    trainable_count,
+)
+from drift_policy.optim import rebind_optimizer
+from drift_policy.schedules import RankSchedule, RankScheduler
 
 __version__ = "0.1.0"
+
+__all__ = [
+    "AlreadyModulatedError",
+    "DriftPolicyError",
+    "ExcludePatternError",
+    "InvalidRankError",
+    "LoRALayer",
+    "NoModulatedLayerError",
+    "OptimizerStateError",
+    "PolicyInputError",
+    "RankModulated",
+    "RankSchedule",
+    "RankScheduler",
+    "Resplit",
+    "ScheduleError",
+    "UnsupportedLayerError",
+    "demodulate",
+    "inject_lora",
+    "lora_layers",
+    "max_rank",
+    "merge_lora",
+    "modulate",
+    "modulated_layers",
+    "ranks",
+    "rebind_optimizer",
+    "reorthonormalize",
+    "set_compute_path",
+    "set_lora_rank",
+    "set_rank",
+    "trainable_count",
+]

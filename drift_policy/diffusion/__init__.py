@@ -1,0 +1,23 @@
+"""The reference diffusion policy (Chi et al. style) used by the examples and benchmarks.
+
+The rank-modulation adapter does not depend on anything here.
+"""
+
+from drift_policy.diffusion.ema import EMA, plain_copy
+from drift_policy.diffusion.encoders import ImageEncoder, ObservationEncoder, StateEncoder
+from drift_policy.diffusion.normalizer import RangeNormalizer, normalize_image
+from drift_policy.diffusion.policy import DiffusionPolicy, PolicyConfig
+from drift_policy.diffusion.unet import ConditionalUnet1D
+
+__all__ = [
+    "EMA",
+    "ConditionalUnet1D",
+    "DiffusionPolicy",
+    "ImageEncoder",
+    "ObservationEncoder",
+    "PolicyConfig",
+    "RangeNormalizer",
+    "StateEncoder",
+    "normalize_image",
+    "plain_copy",
+]

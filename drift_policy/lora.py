@@ -1,0 +1,216 @@
+"""The LoRA baseline of the paper's D(L) and D(LR) variants: low-rank adapters on a frozen base.
+
+    y = W_base x + alpha * (up @ down) x + b
+
+with the weight seen as a matrix exactly as rank modulation sees it (see
+:mod:`drift_policy.modulation.spec`): ``down`` is r x n (for a Conv1d a k-tap convolution to r
+channels), ``up`` is m x r (a 1x1 convolution). ``up`` starts at zero, so injecting adapters
+leaves the network's outputs unchanged; ``down`` starts Kaiming-uniform as in the LoRA paper.
+``alpha`` multiplies the update as in the DRIFT paper's formula (no division by r). The base
+weight is frozen; the bias stays trainable by default (as under rank modulation), so the two
+methods differ only in how the weight is trained.
+
+Changing the rank means merging the adapters into the base and injecting fresh ones
+(:func:`set_lora_rank`): the new adapters are freshly initialised, which is what the paper
+blames for D(LR)'s instability. Rank modulation (:func:`drift_policy.modulate`) is the default
+method of this package; LoRA exists to compare against.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from drift_policy.exceptions import InvalidRankError, NoModulatedLayerError
+from drift_policy.modulation import paths
+from drift_policy.modulation.layer import Resplit, check_rank
+from drift_policy.modulation.modulate import replace_modules, select_targets
+from drift_policy.modulation.spec import LayerSpec
+from drift_policy.optim import rebind_optimizer
+
+
+class LoRALayer(nn.Module):
+    """A frozen Conv1d / ConvTranspose1d / Linear plus a trainable low-rank update."""
+
+    def __init__(
+        self,
+        base: nn.Module,
+        rank: int,
+        alpha: float = 1.0,
+        train_bias: bool = True,
+        name: str = "",
+        generator: torch.Generator | None = None,
+    ) -> None:
+        super().__init__()
+        self.spec = LayerSpec.from_layer(base, name)
+        self.module_name = name
+        where = f"module {name!r}"
+        rank = check_rank(rank, where)
+        if rank > self.spec.max_rank:
+            raise InvalidRankError(
+                f"{where}: LoRA rank {rank} is above the layer's {self.spec.max_rank}"
+            )
+        if not isinstance(alpha, (int, float)) or not math.isfinite(alpha):
+            raise ValueError(f"{where}: alpha must be a finite number, got {alpha!r}")
+        self.alpha = float(alpha)
+        weight = base.weight.detach()
+        self.register_buffer("base_weight", weight.reshape(self.spec.matrix_shape).clone())
+        bias = base.bias
+        if bias is not None:
+            bias.requires_grad_(train_bias)
+        self.register_parameter("bias", bias)
+        self.register_buffer("rank", torch.tensor(rank, dtype=torch.int64))
+        self._new_adapters(rank, generator)
+
+    def _new_adapters(self, rank: int, generator: torch.Generator | None = None) -> None:
+        m, n = self.spec.matrix_shape
+        like = {"dtype": self.base_weight.dtype, "device": self.base_weight.device}
+        down = torch.empty(rank, n, **like)
+        # Kaiming-uniform with a = sqrt(5), as nn.Linear and LoRA initialise their down factor.
+        bound = 1.0 / math.sqrt(n)
+        down.uniform_(-bound, bound, generator=generator)
+        bias = self._parameters.pop("bias", None)
+        self._parameters.pop("up", None)
+        self._parameters.pop("down", None)
+        self.register_parameter("up", nn.Parameter(torch.zeros(m, rank, **like)))
+        self.register_parameter("down", nn.Parameter(down))
+        self.register_parameter("bias", bias)
+        self.rank.fill_(rank)
+
+    @property
+    def matrix_shape(self) -> tuple[int, int]:
+        return self.spec.matrix_shape
+
+    @property
+    def max_rank(self) -> int:
+        return self.spec.max_rank
+
+    @property
+    def current_rank(self) -> int:
+        return int(self.rank)
+
+    def trainable_tensors(self) -> dict[str, nn.Parameter]:
+        return {"up": self.up, "down": self.down}
+
+    def effective_weight(self) -> Tensor:
+        """``W_base + alpha * up @ down``, shaped like the plain layer's weight."""
+        matrix = torch.addmm(self.base_weight, self.up, self.down, alpha=self.alpha)
+        return matrix.view(self.spec.weight_shape)
+
+    def merge(self) -> None:
+        """Fold the adapters into the base weight and zero ``up`` (outputs unchanged)."""
+        with torch.no_grad():
+            self.base_weight.addmm_(self.up, self.down, alpha=self.alpha)
+            self.up.zero_()
+
+    def _load_from_state_dict(  # type: ignore[no-untyped-def]
+        self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, errors
+    ):
+        """Resize the adapters to the checkpoint's rank before loading."""
+        key = prefix + "rank"
+        if key in state_dict and int(state_dict[key]) != self.current_rank:
+            self._new_adapters(int(state_dict[key]))
+        super()._load_from_state_dict(
+            state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, errors
+        )
+
+    def forward(self, x: Tensor, output_size: list[int] | None = None) -> Tensor:
+        if output_size is not None:
+            raise TypeError(f"module {self.module_name!r}: LoRALayer takes no output_size")
+        base = self.base_weight.view(self.spec.weight_shape)
+        y = paths.frozen_dense(self.spec, x, base, self.bias, None)
+        return y + self.spec.factorised(x, self.up * self.alpha, self.down)
+
+    def to_plain(self) -> nn.Module:
+        """An ordinary layer with the merged weight and the same bias Parameter."""
+        with torch.no_grad():
+            weight = nn.Parameter(self.effective_weight().detach().clone())
+        return self.spec.build(weight, self.bias, self.training)
+
+    def extra_repr(self) -> str:
+        m, n = self.matrix_shape
+        return (
+            f"{self.spec.describe()}, matrix={m}x{n}, rank={self.current_rank}, alpha={self.alpha}"
+        )
+
+
+def lora_layers(model: nn.Module) -> list[tuple[str, LoRALayer]]:
+    """``(name, layer)`` for every LoRA layer of ``model``."""
+    return [(n, m) for n, m in model.named_modules() if isinstance(m, LoRALayer)]
+
+
+def inject_lora(
+    model: nn.Module,
+    rank: int,
+    alpha: float = 1.0,
+    layers: Sequence[type[nn.Module]] = (nn.Conv1d,),
+    exclude: Sequence[str] = (),
+    train_bias: bool = True,
+    generator: torch.Generator | None = None,
+) -> nn.Module:
+    """Freeze every matching layer and give it a LoRA adapter of ``min(rank, its maximum)``,
+    in place. Same selection rules as :func:`drift_policy.modulate`; outputs are unchanged."""
+    targets = select_targets(model, layers, exclude, caller="inject_lora")
+    value = check_rank(rank, "inject_lora")
+    top = max(LayerSpec.from_layer(m, n).max_rank for n, m in targets.values())
+    if value > top:
+        raise InvalidRankError(f"inject_lora: rank {value} is above the largest layer rank {top}")
+    wrapped = {
+        key: LoRALayer(
+            m,
+            min(value, LayerSpec.from_layer(m, n).max_rank),
+            alpha,
+            train_bias,
+            n,
+            generator,
+        )
+        for key, (n, m) in targets.items()
+    }
+    return replace_modules(model, dict(wrapped))
+
+
+def _require(model: nn.Module, caller: str) -> list[tuple[str, LoRALayer]]:
+    found = lora_layers(model)
+    if not found:
+        raise NoModulatedLayerError(f"{caller}: {type(model).__name__} holds no LoRA layer")
+    return found
+
+
+def merge_lora(model: nn.Module) -> nn.Module:
+    """Replace every LoRA layer by an ordinary layer with the merged weight (in place)."""
+    found = _require(model, "merge_lora")
+    return replace_modules(model, {id(layer): layer.to_plain() for _, layer in found})
+
+
+def set_lora_rank(
+    model: nn.Module,
+    rank: int,
+    optimizer: torch.optim.Optimizer | None = None,
+    generator: torch.Generator | None = None,
+) -> list[Resplit]:
+    """Merge every adapter into its base and inject a fresh one at ``min(rank, maximum)``.
+
+    The output is unchanged (the fresh ``up`` is zero). With ``optimizer`` the new adapters
+    replace the old ones in their param groups with fresh (reset) state: a fresh adapter has
+    no gradient history.
+    """
+    found = _require(model, "set_lora_rank")
+    value = check_rank(rank, "set_lora_rank")
+    top = max(layer.max_rank for _, layer in found)
+    if value > top:
+        raise InvalidRankError(f"set_lora_rank: rank {value} is above the largest layer rank {top}")
+    changes = []
+    for name, layer in found:
+        old = layer.trainable_tensors()
+        old_rank = layer.current_rank
+        layer.merge()
+        layer._new_adapters(min(value, layer.max_rank), generator)
+        changes.append(
+            Resplit(layer, name, old_rank, layer.current_rank, old, layer.trainable_tensors())
+        )
+    if optimizer is not None:
+        rebind_optimizer(optimizer, changes, moments="reset")
+    return changes

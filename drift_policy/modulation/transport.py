@@ -1,0 +1,114 @@
+"""Carry gradient statistics (optimizer moments) across a re-split of one layer.
+
+A layer's trainable tensors are either the dense weight matrix ``W`` or the factors
+``(U, s, Vh)`` of its trainable part. A weight-space gradient ``G`` maps to factor gradients as
+
+    g_U = G Vh^T diag(s),   g_s = diag(U^T G Vh^T),   g_Vh = diag(s) U^T G.
+
+First moments (Adam's ``exp_avg``, SGD's ``momentum_buffer``) are averages of gradients, hence
+linear in ``G``: they are carried by expressing the new factors in the old ones (least squares,
+``Vh'^T ~ Vh^T A`` and ``U' ~ U B``) or, from a dense weight, exactly. From a dense weight to
+factors this is exact; from factors to factors it is exact for directions that were trainable
+before (a rank decrease right after a split); a direction that was frozen before has no
+history and starts at zero. Back to a dense weight, the smallest ``G`` consistent with the
+factor moments is used.
+
+Second moments (``exp_avg_sq``) are averages of squared gradients; they are carried through the
+same maps with squared coefficients, which is exact when the map only permutes or flips signs
+of directions and is the usual diagonal (independent-entries) approximation otherwise.
+:func:`floor_second_moment` then keeps Adam's bias-corrected ``v`` at least ``m^2``, so no
+carried element can take a step larger than a fresh Adam step (``lr`` per element).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+#: (U, s, Vh) of a layer's trainable part; None stands for a dense trainable weight.
+Factors = tuple[Tensor, Tensor, Tensor]
+Moments = dict[str, Tensor]
+
+
+def _safe_inverse(s: Tensor) -> Tensor:
+    """1 / s, with 0 where s is (numerically) zero: such directions carry no history."""
+    tiny = torch.finfo(s.dtype).eps * max(float(s.abs().max()), 1.0)
+    return torch.where(s.abs() > tiny, 1.0 / s, torch.zeros_like(s))
+
+
+class MomentMap:
+    """Maps the moments of one layer's old trainable tensors (``{"weight": W-shaped (m, n)}``
+    or ``{"u", "s", "vh"}``) to moments of its new ones. All tensors in float64."""
+
+    def __init__(self, old: Factors | None, new: Factors | None) -> None:
+        if old is None and new is None:
+            raise ValueError("MomentMap: a dense layer stays dense; nothing to map")
+        self.old, self.new = old, new
+        if old is not None and new is not None:
+            u, s, vh = old
+            u2, s2, vh2 = new
+            self.a = torch.linalg.pinv(vh.t()) @ vh2.t()  # Vh'^T ~ Vh^T A
+            self.b = torch.linalg.pinv(u) @ u2  # U' ~ U B
+            inv = _safe_inverse(s)
+            self.coef_u = inv.unsqueeze(1) * self.a * s2  # g_U' = g_U coef_u
+            self.coef_vh = (inv.unsqueeze(1) * self.b * s2).t()  # g_Vh' = coef_vh g_Vh
+        elif old is not None:
+            u, s, vh = old
+            self.inv = _safe_inverse(s)
+            self.u_dual = torch.linalg.pinv(u).t()  # U^T u_dual = I
+            self.vh_dual = torch.linalg.pinv(vh.t())  # vh_dual Vh^T = I
+
+    def linear(self, first: Moments) -> Moments:
+        """Carry a first moment (anything that averages gradients)."""
+        if self.old is None:
+            assert self.new is not None
+            u2, s2, vh2 = self.new
+            g = first["weight"]
+            ug = u2.t() @ g
+            return {"u": g @ vh2.t() * s2, "s": (ug * vh2).sum(1), "vh": s2.unsqueeze(1) * ug}
+        u, s, vh = self.old
+        if self.new is None:
+            left = self.inv.unsqueeze(1) * first["vh"]  # U^T G   (r x n)
+            right = first["u"] * self.inv  # G Vh^T  (m x r)
+            correction = self.u_dual @ (u.t() @ right) @ self.vh_dual
+            return {"weight": self.u_dual @ left + right @ self.vh_dual - correction}
+        inv = _safe_inverse(s)
+        # K = U^T G Vh^T from both factor moments, its diagonal from the moment of s.
+        k = 0.5 * (inv.unsqueeze(1) * (first["vh"] @ vh.t()) + (u.t() @ first["u"]) * inv)
+        k = k - torch.diag(torch.diagonal(k)) + torch.diag(first["s"])
+        return {
+            "u": first["u"] @ self.coef_u,
+            "s": ((self.b.t() @ k) * self.a.t()).sum(1),
+            "vh": self.coef_vh @ first["vh"],
+        }
+
+    def quadratic(self, second: Moments) -> Moments:
+        """Carry a second moment (anything that averages squared gradients)."""
+        if self.old is None:
+            assert self.new is not None
+            u2, s2, vh2 = self.new
+            q = second["weight"]
+            u2sq, vh2sq, s2sq = u2.square(), vh2.square(), s2.square()
+            uq = u2sq.t() @ q
+            return {"u": q @ vh2sq.t() * s2sq, "s": (uq * vh2sq).sum(1), "vh": s2sq[:, None] * uq}
+        if self.new is None:
+            inv2 = self.inv.square()
+            q_left = inv2.unsqueeze(1) * second["vh"]
+            q_right = second["u"] * inv2
+            return {"weight": self.u_dual.square() @ q_left + q_right @ self.vh_dual.square()}
+        return {
+            "u": second["u"] @ self.coef_u.square(),
+            "s": (self.b.square() * self.a.square()).t() @ second["s"],
+            "vh": self.coef_vh.square() @ second["vh"],
+        }
+
+
+def floor_second_moment(
+    first: Tensor, second: Tensor, step: float, betas: tuple[float, float]
+) -> Tensor:
+    """``second`` raised where needed so that Adam's bias-corrected ``v >= m^2``."""
+    beta1, beta2 = betas
+    if step <= 0:
+        return second.clamp_min(0.0)
+    scale = (1.0 - beta2**step) / (1.0 - beta1**step) ** 2
+    return torch.maximum(second.clamp_min(0.0), first.square() * scale)

@@ -1,0 +1,92 @@
+"""State dicts restore modulated models, ranks included; demodulate gives deployable layers."""
+
+from __future__ import annotations
+
+import io
+
+import pytest
+import torch
+from policy_helpers import diffusers_inputs, make_diffusers_unet, make_unet, rel_err, unet_inputs
+from torch import nn
+
+import drift_policy as dp
+
+
+def _save_load(state):
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    buffer.seek(0)
+    return torch.load(buffer, weights_only=True)
+
+
+@pytest.mark.parametrize("rank", [1, 7, 32, 64])
+def test_round_trip_into_a_fresh_model_at_another_rank(rank):
+    model = make_unet()
+    dp.modulate(model, rank=rank)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+    inputs = unet_inputs()
+    for _ in range(2):
+        opt.zero_grad()
+        model(*inputs).square().mean().backward()
+        opt.step()
+    state = _save_load(model.state_dict())
+    assert all(state[f"{n}.rank"].item() == min(rank, m) for n, (_, m) in dp.ranks(model).items())
+    fresh = make_unet(seed=3)  # other weights
+    dp.modulate(fresh, rank=5)  # and another rank
+    fresh.load_state_dict(state)
+    assert dp.ranks(fresh) == dp.ranks(model)
+    with torch.no_grad():
+        assert (
+            rel_err(fresh(*inputs), model(*inputs)) < 1e-13
+        )  # separate allocations may differ in the last bit
+    for (_, a), (_, b) in zip(dp.modulated_layers(model), dp.modulated_layers(fresh), strict=True):
+        assert a.is_dense == b.is_dense
+        assert {k for k, _ in a.named_parameters()} == {k for k, _ in b.named_parameters()}
+
+
+def test_fresh_model_trains_on_after_restore():
+    model = make_unet()
+    dp.modulate(model, rank=9)
+    fresh = dp.modulate(make_unet(seed=4))
+    fresh.load_state_dict(model.state_dict())
+    inputs = unet_inputs()
+    fresh(*inputs).square().mean().backward()
+    assert all(p.grad is not None for p in fresh.parameters())
+    dp.set_rank(fresh, 3)
+    with torch.no_grad():
+        assert rel_err(fresh(*inputs), model(*inputs)) < 1e-12
+
+
+def test_bad_rank_in_checkpoint_is_reported():
+    model = dp.modulate(make_unet(), rank=4)
+    state = model.state_dict()
+    state["down.1.0.conv1.0.rank"] = torch.tensor(10_000)
+    with pytest.raises(RuntimeError, match="rank 10000 is outside"):
+        dp.modulate(make_unet()).load_state_dict(state)
+
+
+def test_diffusers_round_trip_and_demodulated_deployment():
+    model = make_diffusers_unet()
+    x, t = diffusers_inputs()
+    dp.modulate(model, rank=6)
+    with torch.no_grad():
+        y = model(x, t).sample
+    fresh = dp.modulate(make_diffusers_unet(seed=9))
+    fresh.load_state_dict(_save_load(model.state_dict()))
+    with torch.no_grad():
+        assert (
+            rel_err(fresh(x, t).sample, y) < 1e-13
+        )  # separate allocations may differ in the last bit
+    plain = dp.demodulate(fresh)
+    assert not any(isinstance(m, dp.RankModulated) for m in plain.modules())
+    deployed = make_diffusers_unet(seed=11)
+    deployed.load_state_dict(_save_load(plain.state_dict()))  # a plain model, plain keys
+    with torch.no_grad():
+        assert rel_err(deployed(x, t).sample, y) < 1e-12
+
+
+def test_module_to_dtype_keeps_rank_buffer_integer():
+    layer = dp.modulate(nn.Conv1d(4, 8, 3), rank=2)
+    layer.double()
+    assert layer.rank.dtype == torch.int64 and layer.u.dtype == torch.float64
+    assert layer.w_frozen.dtype == torch.float64
