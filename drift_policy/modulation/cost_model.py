@@ -5,14 +5,17 @@ The model counts multiply-adds per kernel and divides by a per-kernel-class rate
 cost per kernel call and a cost per element for the additions the factorised paths need::
 
     seconds = sum_kernels (macs / rate[class] + call_overhead) + elements * element_cost
+              + gathered_elements * gather_cost + trainable_numbers * optimizer_element_cost
 
-Rates differ by class because a CPU library runs them at very different speeds: oneDNN's
-convolution weight gradient is slow on short sequences (measured on the 2-core Xeon of these
-machines, one thread: 14 GMAC/s at length 4, 40 at length 8, 64 at length 16, against about
-60 for the forward), so its rate is scaled by ``min(1, length / weight_grad_saturation)``.
-The constants are fits to micro-benchmarks on that machine (``benchmarks/rank_step.py
---check-cost-model`` prints measured against predicted); only the ratios between them matter
-for the choice. The CUDA constants are placeholders that were never measured (no GPU was
+Rates differ by class because a CPU library runs them at very different speeds. Measured on
+the 2-core Xeon of these machines, one thread, counting only the multiply-adds on real input
+(oneDNN skips the taps on zero padding): convolution forward and input gradient 31-45 GMAC/s
+at length 4, about 60 at length 8 and 16; weight gradient 14-16 at length 4, 32-35 at length
+8, 57 at length 16; matrix products 71-79 at every size used here; Adam 4 ns per parameter.
+So convolution rates are scaled by ``min(1, length / saturation)``. The constants below are
+those fits; ``benchmarks/rank_step.py --check-cost-model`` times every path of every layer
+shape of a U-Net against the predictions. Only the ratios between constants matter for the
+choice. The CUDA constants are placeholders that were never measured (no GPU was
 available); they keep the choice sensible (weight gradients at full speed) but are not fits.
 """
 
@@ -27,7 +30,7 @@ PathName = str
 
 @dataclasses.dataclass(frozen=True)
 class CostModel:
-    """Rates in multiply-adds per second; overheads in seconds."""
+    """Rates in multiply-adds per second; overheads and per-element costs in seconds."""
 
     conv_forward_rate: float
     conv_input_grad_rate: float
@@ -35,98 +38,121 @@ class CostModel:
     gemm_rate: float
     call_overhead: float
     element_cost: float
-    # Length at which the convolution weight gradient reaches its full rate (CPU oneDNN).
+    # Seconds per element copied with a strided gather (im2col, transposes).
+    gather_cost: float = 0.0
+    # Seconds per trainable number for the optimizer step and the gradient buffer.
+    optimizer_element_cost: float = 0.0
+    # Sequence lengths at which the convolution forward / input gradient and the weight
+    # gradient reach their full rates (CPU oneDNN); shorter sequences scale the rate down.
+    conv_saturation: float = 1.0
     weight_grad_saturation: float = 1.0
 
-    def _weight_grad_rate(self, length: float) -> float:
-        scale = min(1.0, max(length, 1.0) / self.weight_grad_saturation)
-        return self.conv_weight_grad_rate * scale
+    def _rates(self, kind: str, length: float) -> tuple[float, float, float]:
+        if kind == "linear":
+            return self.gemm_rate, self.gemm_rate, self.gemm_rate
+        length = max(length, 1.0)
+        short = min(1.0, length / self.conv_saturation)
+        short_w = min(1.0, length / self.weight_grad_saturation)
+        return (
+            self.conv_forward_rate * short,
+            self.conv_input_grad_rate * short,
+            self.conv_weight_grad_rate * short_w,
+        )
 
     def estimate(
         self,
         spec: LayerSpec,
         rank: int,
-        positions: int,
+        input_shape: tuple[int, ...],
         path: PathName,
         needs_input_grad: bool = True,
-        length: int | None = None,
     ) -> float:
-        """Predicted seconds for one forward and backward of the layer on ``positions``
-        positions (batch times length) with the trainable rank ``rank``.
+        """Predicted seconds for one forward, backward and optimizer update of the layer on an
+        input of ``input_shape`` with the trainable rank ``rank``.
 
         ``path`` is ``"dense"`` (an ordinary trainable weight), ``"frozen"`` (an ordinary weight
-        with no weight gradient: the floor), or one of ``reference``, ``split``, ``merged``.
+        with no weight gradient: the floor), or one of ``reference``, ``split``,
+        ``split_gemm``, ``merged``.
         """
         m, n = spec.matrix_shape
-        r = rank
-        p = float(positions)
-        seq = float(length if length is not None else positions)
-        linear = spec.kind == "linear"
-        fwd = self.gemm_rate if linear else self.conv_forward_rate
-        dxr = self.gemm_rate if linear else self.conv_input_grad_rate
-        dwr = self.gemm_rate if linear else self._weight_grad_rate(seq)
-        # Terms as (macs, rate); each is one kernel call.
-        terms: list[tuple[float, float]] = []
-        elements = 0.0
-        dense_fwd = (m * n * p, fwd)
-        dense_dx = (m * n * p, dxr)
-        dense_dw = (m * n * p, dwr)
-        # The factorised trainable part: the n-side (k-tap) and the m-side (1x1) operations.
-        side_n, side_m = n * r * p, m * r * p
-        fact_fwd = [(side_n, fwd), (side_m, fwd)]
-        fact_dw = [(side_n, dwr), (side_m, dwr)]
-        fact_dz = [(side_m, dxr)]
-        fact_dx = [(side_n, dxr)]
-        recompose = [(m * n * r, self.gemm_rate)]
-        out_elems = m * p
+        geo = spec.geometry(tuple(input_shape))
+        r, p = float(rank), float(geo.positions)
+        fwd, dxr, dwr = self._rates(spec.kind, float(geo.length))
+        gemm = self.gemm_rate
+        dx = needs_input_grad
+        # Convolution libraries skip the taps on zero padding; matrix products on unfolded
+        # input (and the recomposition) do not.
+        dense = m * n * p * geo.valid_fraction
+        side_n, side_m = n * r * p, m * r * p  # the k-tap (n) and 1x1 (m) halves of U S Vh
+        conv_n = side_n * geo.valid_fraction
+        # (multiply-adds, rate) per kernel call, and element-wise traffic, per path.
+        terms: list[tuple[float, float]]
+        elements = gathers = 0.0
         if path == "dense":
-            terms = [dense_fwd, dense_dw] + ([dense_dx] if needs_input_grad else [])
+            terms = [(dense, fwd), (dense, dwr)] + ([(dense, dxr)] if dx else [])
+            trainable = m * n
         elif path == "frozen":
-            terms = [dense_fwd] + ([dense_dx] if needs_input_grad else [])
-            elements += 2 * out_elems  # the bias added outside, and its gradient
-        elif path == "reference":
-            terms = [*recompose, dense_fwd, dense_dw, (2 * m * n * r, self.gemm_rate)]
-            terms += [dense_dx] if needs_input_grad else []
-            elements += 2 * m * n
-        elif path == "split":
-            terms = [dense_fwd, *fact_fwd, *fact_dz, *fact_dw]
-            terms += [dense_dx, *fact_dx] if needs_input_grad else []
-            elements += 3 * out_elems + (n * p if needs_input_grad else 0)
-        elif path == "merged":
-            terms = [*recompose, dense_fwd, *fact_fwd, *fact_dz, *fact_dw]
-            terms += [dense_dx] if needs_input_grad else []
-            elements += 4 * out_elems + m * n
+            terms = [(dense, fwd)] + ([(dense, dxr)] if dx else [])
+            elements = 2 * m * p  # the bias added outside, and its gradient
+            trainable = 0
         else:
-            raise ValueError(f"cost model: unknown path {path!r}")
+            trainable = r * (m + n + 1)
+            if path == "reference":
+                terms = [(m * n * r, gemm), (dense, fwd), (dense, dwr), (2 * m * n * r, gemm)]
+                terms += [(dense, dxr)] if dx else []
+                elements = 2 * m * n
+            elif path == "split":
+                terms = [(dense, fwd), (conv_n, fwd), (side_m, fwd), (side_m, dxr)]
+                terms += [(conv_n, dwr), (side_m, dwr)]
+                terms += [(dense, dxr), (conv_n, dxr)] if dx else []
+                elements = 3 * m * p + (n * p / spec.kernel_size if dx else 0)
+            elif path == "split_gemm":
+                terms = [(dense, fwd), (side_n, gemm), (side_m, gemm), (side_m, gemm)]
+                terms += [(side_m, gemm), (side_n, gemm)]
+                terms += [(dense, dxr), (conv_n, dxr)] if dx else []
+                elements = 3 * m * p + (n * p / spec.kernel_size if dx else 0)
+                gathers = 2 * n * p + 2 * m * p  # im2col twice, two transposes
+            elif path == "merged":
+                terms = [(m * n * r, gemm), (dense, fwd), (conv_n, fwd), (side_m, fwd)]
+                terms += [(side_m, dxr), (conv_n, dwr), (side_m, dwr)]
+                terms += [(dense, dxr)] if dx else []
+                elements = 4 * m * p + m * n
+            else:
+                raise ValueError(f"cost model: unknown path {path!r}")
         seconds = sum(macs / rate + self.call_overhead for macs, rate in terms)
-        return seconds + elements * self.element_cost
+        seconds += elements * self.element_cost + gathers * self.gather_cost
+        return seconds + trainable * self.optimizer_element_cost
 
     def choose(
         self,
         spec: LayerSpec,
         rank: int,
-        positions: int,
+        input_shape: tuple[int, ...],
         needs_input_grad: bool = True,
-        length: int | None = None,
     ) -> PathName:
         """The cheapest training path for a layer below its full rank."""
         candidates = ["reference"]
         if spec.factorisable:
             candidates += ["split", "merged"]
+            if spec.kind == "conv1d":
+                candidates.append("split_gemm")
         return min(
             candidates,
-            key=lambda p: self.estimate(spec, rank, positions, p, needs_input_grad, length),
+            key=lambda p: self.estimate(spec, rank, input_shape, p, needs_input_grad),
         )
 
 
 #: Fitted on the 2-core Xeon (Sapphire Rapids, AVX-512) of these machines, one thread.
 CPU_COST_MODEL = CostModel(
-    conv_forward_rate=55e9,
-    conv_input_grad_rate=55e9,
+    conv_forward_rate=62e9,
+    conv_input_grad_rate=62e9,
     conv_weight_grad_rate=60e9,
-    gemm_rate=70e9,
-    call_overhead=30e-6,
-    element_cost=1.0e-9,
+    gemm_rate=75e9,
+    call_overhead=15e-6,
+    element_cost=0.6e-9,
+    gather_cost=1.5e-9,
+    optimizer_element_cost=4.5e-9,
+    conv_saturation=7.0,
     weight_grad_saturation=16.0,
 )
 
@@ -138,6 +164,8 @@ CUDA_COST_MODEL = CostModel(
     gemm_rate=50e12,
     call_overhead=8e-6,
     element_cost=1.0e-12,
+    gather_cost=2.0e-12,
+    optimizer_element_cost=2.0e-11,
 )
 
 

@@ -143,7 +143,9 @@ class RankModulated(nn.Module):
     def _cached_weight(self) -> Tensor:
         """The effective weight without autograd, recomputed only when a factor changed."""
         tensors = (self.w_frozen, self.u, self.s, self.vh)
-        key = tuple((t.data_ptr(), t._version, t.dtype, t.device) for t in tensors)
+        # Versions count in-place updates (optimizer steps, load_state_dict); moves between
+        # devices or dtypes go through _apply, which clears the cache.
+        key = tuple((id(t), t._version) for t in tensors)
         if self._weight_cache is None or self._weight_cache[0] != key:
             with torch.no_grad():
                 weight = paths.recompose(*tensors).view(self.spec.weight_shape)
@@ -331,9 +333,7 @@ class RankModulated(nn.Module):
         choice = self._choices.get(key)
         if choice is None:
             model = self.cost_model or default_cost_model(x.device.type)
-            positions = self.spec.positions(x)
-            length = x.shape[-1] if self.spec.kind != "linear" else positions
-            choice = model.choose(self.spec, self.current_rank, positions, needs_dx, length)
+            choice = model.choose(self.spec, self.current_rank, tuple(x.shape), needs_dx)
             self._choices[key] = choice
         return choice
 

@@ -43,6 +43,22 @@ SUPPORTED_TYPES: tuple[type[nn.Module], ...] = (nn.Conv1d, nn.ConvTranspose1d, n
 
 
 @dataclasses.dataclass(frozen=True)
+class Geometry:
+    """How one input shape meets a layer's matrix.
+
+    ``positions``: how many times the matrix is applied (Conv1d: batch times output length;
+    ConvTranspose1d: batch times input length, each input position scattering one column;
+    Linear: rows). ``length``: the sequence length of those positions. ``valid_fraction``: the
+    share of kernel taps that fall on real input rather than on zero padding (a convolution
+    library skips the others; at length 4 with k = 5 and padding 2 it is 0.7).
+    """
+
+    positions: int
+    length: int
+    valid_fraction: float
+
+
+@dataclasses.dataclass(frozen=True)
 class LayerSpec:
     """The settings of one Conv1d, ConvTranspose1d or Linear layer (everything but its tensors)."""
 
@@ -174,24 +190,30 @@ class LayerSpec:
             self.dilation,
         )
 
-    def positions(self, x: Tensor) -> int:
-        """How many times the matrix is applied for input ``x`` (batch times length).
-
-        For Conv1d this is the number of output positions, for ConvTranspose1d the number of
-        input positions (each scatters one column of ``W``), for Linear the number of rows.
-        """
+    def geometry(self, shape: tuple[int, ...]) -> Geometry:
+        """How the matrix is applied to an input of ``shape`` (see :class:`Geometry`)."""
         if self.kind == "linear":
-            return x.numel() // max(self.in_features, 1)
-        batch = x.shape[0] if x.dim() == 3 else 1
-        length = x.shape[-1]
+            rows = 1
+            for d in shape[:-1]:
+                rows *= d
+            return Geometry(rows, rows, 1.0)
+        batch = shape[0] if len(shape) == 3 else 1
+        length = shape[-1]
         if self.kind == "conv_transpose1d":
-            return batch * length
+            return Geometry(batch * length, length, 1.0)
         if isinstance(self.padding, str):  # "same" keeps the length, "valid" pads nothing
-            pad_total = 0 if self.padding == "valid" else self.dilation * (self.kernel_size - 1)
+            total = 0 if self.padding == "valid" else self.dilation * (self.kernel_size - 1)
+            left = total // 2
         else:
-            pad_total = 2 * self.padding
+            total, left = 2 * self.padding, self.padding
         span = self.dilation * (self.kernel_size - 1) + 1
-        return batch * max((length + pad_total - span) // self.stride + 1, 0)
+        out = max((length + total - span) // self.stride + 1, 0)
+        taps = sum(
+            0 <= t * self.stride + j * self.dilation - left < length
+            for t in range(out)
+            for j in range(self.kernel_size)
+        )
+        return Geometry(batch * out, out, taps / max(out * self.kernel_size, 1))
 
     def build(self, weight: nn.Parameter, bias: nn.Parameter | None, training: bool) -> nn.Module:
         """An ordinary nn layer with these settings holding the given Parameter objects."""

@@ -45,7 +45,7 @@ def test_paths_match_reference(name, needs_input_grad):
     y_ref = layer(x)
     dy = torch.randn_like(y_ref)
     y_ref, g_ref = _grads(layer, x, dy)
-    allowed = ["split", "merged"] if layer.spec.factorisable else []
+    allowed = [p for p in paths.PATHS if p != "reference"] if layer.spec.factorisable else []
     for path in allowed:
         layer.path = path
         y, g = _grads(layer, x, dy)
@@ -109,7 +109,7 @@ def test_whole_network_paths_agree():
     base = make_unet((16, 32, 64))
     inputs = unet_inputs()
     results = {}
-    for path in ("reference", "split", "merged", "auto"):
+    for path in (*paths.PATHS, "auto"):
         model = make_unet((16, 32, 64))
         model.load_state_dict(base.state_dict())
         dp.modulate(model, rank=6)
@@ -161,3 +161,31 @@ def test_frozen_weight_bias_outside_matches_plain():
     gx, gb = torch.autograd.grad(y.sin().sum(), (x, layer.bias))
     gx_ref, gb_ref = torch.autograd.grad(y_ref.sin().sum(), (x, conv_ref.bias))
     assert rel_err(gx, gx_ref) < 1e-13 and rel_err(gb, gb_ref) < 1e-13
+
+
+def test_geometry_counts_the_taps_on_real_input():
+    from drift_policy.modulation.spec import LayerSpec
+
+    spec = LayerSpec.from_layer(nn.Conv1d(8, 8, 5, padding=2), "c")
+    geo = spec.geometry((64, 8, 4))
+    assert (geo.positions, geo.length) == (256, 4)
+    assert geo.valid_fraction == pytest.approx(14 / 20)  # 3 + 4 + 4 + 3 of 4 * 5 taps
+    assert spec.geometry((2, 8, 400)).valid_fraction > 0.99
+    strided = LayerSpec.from_layer(nn.Conv1d(8, 8, 3, stride=2, padding=1), "d")
+    assert strided.geometry((1, 8, 16)).positions == 8
+    lin = LayerSpec.from_layer(nn.Linear(8, 3), "l")
+    assert lin.geometry((5, 7, 8)).positions == 35
+
+
+def test_cost_model_prefers_factorised_paths_only_at_low_rank():
+    from drift_policy.modulation.cost_model import CPU_COST_MODEL as cost
+    from drift_policy.modulation.spec import LayerSpec
+
+    spec = LayerSpec.from_layer(nn.Conv1d(1024, 1024, 5, padding=2), "big")
+    shape = (64, 1024, 4)
+    plain = cost.estimate(spec, 1024, shape, "dense")
+    frozen = cost.estimate(spec, 1024, shape, "frozen")
+    low = min(cost.estimate(spec, 32, shape, p) for p in paths.PATHS)
+    high = min(cost.estimate(spec, 1000, shape, p) for p in paths.PATHS)
+    assert frozen < low < plain < high
+    assert cost.choose(spec, 32, shape) in ("split", "split_gemm")

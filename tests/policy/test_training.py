@@ -14,6 +14,7 @@ from policy_helpers import (
 )
 
 import drift_policy as dp
+from drift_policy.modulation.paths import PATHS
 
 
 def _denoising_batch(batch=16, seed=0, dtype=torch.float32):
@@ -25,7 +26,7 @@ def _denoising_batch(batch=16, seed=0, dtype=torch.float32):
     return (clean + noise).to(dtype), t, cond.to(dtype), noise.to(dtype)
 
 
-@pytest.mark.parametrize("path", ["auto", "reference", "split", "merged"])
+@pytest.mark.parametrize("path", ["auto", *PATHS])
 def test_adam_steps_lower_the_loss_at_reduced_rank(path):
     model = make_unet((32, 64, 128), dtype=torch.float32)
     dp.modulate(model, rank=16)
