@@ -9,7 +9,7 @@ PYTEST_ARGS ?=
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv test test-fast lint format demo bench clean
+.PHONY: venv test test-fast lint format demo bench bench-rank clean
 
 $(STAMP): pyproject.toml Makefile
 	$(PYTHON) -m venv $(VENV)
@@ -42,6 +42,10 @@ demo: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/env_speed.py
+
+## Rank-modulated training step against the plain one (a few minutes on 2 CPU cores).
+bench-rank: $(STAMP)
+	$(BIN)/python benchmarks/rank_step.py --preset cpu
 
 clean:
 	rm -rf $(VENV) build dist .pytest_cache

@@ -56,8 +56,8 @@ RANK_DIVISORS = (1, 2, 4, 8, 32)
 class Args:
     preset: str = "cpu"
     device: str = "cpu"
-    rounds: int = 7
-    warmup: int = 2
+    rounds: int = 9
+    warmup: int = 1
     threads: int = 1
     inference: bool = True
     check_cost_model: bool = False
@@ -97,7 +97,9 @@ def build_configs(base: nn.Module, device: torch.device) -> tuple[Config, list[C
     floor_ours = dp.modulate(fresh())
     for _, layer in dp.modulated_layers(floor_ours):
         layer.weight.requires_grad_(False)
+    twin = fresh()
     configs = [
+        Config("plain (a second copy)", twin, optimizer(twin)),
         Config("floor (issue)", floor_issue, optimizer(floor_issue)),
         Config("floor (ours)", floor_ours, optimizer(floor_ours)),
     ]
@@ -119,37 +121,61 @@ def make_batch(preset: dict, device: torch.device, seed: int) -> tuple[torch.Ten
     return tuple(t.to(device) for t in (sample, timestep, cond, target))
 
 
-def train_step(config: Config, batch: tuple[torch.Tensor, ...], device: torch.device) -> float:
+def _timed(run: Callable[[], None], device: torch.device) -> tuple[float, float]:
+    """(wall-clock seconds, CPU seconds of this thread) of one call."""
+    _sync(device)
+    wall, cpu = time.perf_counter(), time.thread_time()
+    run()
+    _sync(device)
+    return time.perf_counter() - wall, time.thread_time() - cpu
+
+
+def train_step(
+    config: Config, batch: tuple[torch.Tensor, ...], device: torch.device
+) -> tuple[float, float]:
     sample, timestep, cond, target = batch
-    _sync(device)
-    start = time.perf_counter()
-    config.optimizer.zero_grad(set_to_none=True)
-    loss = nn.functional.mse_loss(config.model(sample, timestep, cond), target)
-    loss.backward()
-    config.optimizer.step()
-    _sync(device)
-    elapsed = time.perf_counter() - start
+
+    def step() -> None:
+        config.optimizer.zero_grad(set_to_none=True)
+        loss = nn.functional.mse_loss(config.model(sample, timestep, cond), target)
+        loss.backward()
+        config.optimizer.step()
+
+    elapsed = _timed(step, device)
     config.optimizer.zero_grad(set_to_none=True)  # free the gradients between timed steps
     return elapsed
 
 
-def forward_step(model: nn.Module, batch: tuple[torch.Tensor, ...], device: torch.device) -> float:
+def forward_step(
+    model: nn.Module, batch: tuple[torch.Tensor, ...], device: torch.device
+) -> tuple[float, float]:
     sample, timestep, cond, _ = batch
-    _sync(device)
-    start = time.perf_counter()
-    with torch.no_grad():
-        model(sample, timestep, cond)
-    _sync(device)
-    return time.perf_counter() - start
+
+    def forward() -> None:
+        with torch.no_grad():
+            model(sample, timestep, cond)
+
+    return _timed(forward, device)
+
+
+def _stats(values: list[float]) -> dict[str, float]:
+    q = statistics.quantiles(values, n=4) if len(values) > 1 else [values[0]] * 3
+    return {"ratio": statistics.median(values), "q25": q[0], "q75": q[2]}
 
 
 def interleaved(
-    plain: Callable[[], float], variants: dict[str, Callable[[], float]], rounds: int
+    plain: Callable[[], tuple[float, float]],
+    variants: dict[str, Callable[[], tuple[float, float]]],
+    rounds: int,
+    clock: int,
 ) -> dict[str, dict[str, float]]:
-    """``plain, A, plain, B, ..., plain`` per round; ratios against the neighbouring plains."""
-    ratios: dict[str, list[float]] = {k: [] for k in variants}
-    times: dict[str, list[float]] = {k: [] for k in variants}
-    plain_times: list[float] = []
+    """``plain, A, plain, B, ..., plain`` per round; each variant's ratio is its time over the
+    mean of the plain steps right before and after it. ``clock`` 0 reads wall-clock time, 1
+    this thread's CPU time; the other clock's median ratio is kept as ``ratio_other``, and
+    ``best_ratio`` is the ratio of the fastest runs."""
+    ratios: dict[str, list[tuple[float, float]]] = {k: [] for k in variants}
+    times: dict[str, list[tuple[float, float]]] = {k: [] for k in variants}
+    plain_times: list[tuple[float, float]] = []
     for _ in range(rounds):
         before = plain()
         plain_times.append(before)
@@ -157,23 +183,23 @@ def interleaved(
             t = run()
             after = plain()
             plain_times.append(after)
-            ratios[name].append(t / (0.5 * (before + after)))
+            ratios[name].append(tuple(t[c] / (0.5 * (before[c] + after[c])) for c in (0, 1)))
             times[name].append(t)
             before = after
+    other = 1 - clock
+    best_plain = min(t[clock] for t in plain_times)
     out = {
-        "plain": {"median_s": statistics.median(plain_times), "ratio": 1.0, "q25": 1.0, "q75": 1.0}
-    }
+        "plain": {
+            "median_s": statistics.median(t[clock] for t in plain_times),
+            "ratio": 1.0, "q25": 1.0, "q75": 1.0, "ratio_other": 1.0, "best_ratio": 1.0,
+        }
+    }  # fmt: skip
     for name in variants:
-        q = (
-            statistics.quantiles(ratios[name], n=4)
-            if len(ratios[name]) > 1
-            else [ratios[name][0]] * 3
-        )
         out[name] = {
-            "median_s": statistics.median(times[name]),
-            "ratio": statistics.median(ratios[name]),
-            "q25": q[0],
-            "q75": q[2],
+            "median_s": statistics.median(t[clock] for t in times[name]),
+            **_stats([r[clock] for r in ratios[name]]),
+            "ratio_other": statistics.median(r[other] for r in ratios[name]),
+            "best_ratio": min(t[clock] for t in times[name]) / best_plain,
         }
     return out
 
@@ -352,6 +378,7 @@ def check_cost_model(
 def main(args: Args) -> dict:
     if args.preset not in PRESETS:
         raise SystemExit(f"unknown preset {args.preset!r}; choose from {sorted(PRESETS)}")
+    started = time.perf_counter()
     device = torch.device(args.device)
     if device.type == "cpu":
         torch.set_num_threads(args.threads)
@@ -368,19 +395,27 @@ def main(args: Args) -> dict:
     for config in [plain, *configs]:
         for _ in range(args.warmup):
             train_step(config, batch, device)
+    clock = 1 if device.type == "cpu" and torch.get_num_threads() == 1 else 0
     timing = interleaved(
         lambda: train_step(plain, batch, device),
         {c.name: (lambda c=c: train_step(c, batch, device)) for c in configs},
         args.rounds,
+        clock,
     )
     memory = {c.name: tensor_accounting(c, batch) for c in [plain, *configs]}
     inputs = layer_inputs(configs[-1].model, batch)
     t_plain = timing["plain"]["median_s"]
-    predicted = {"plain": 1.0, "floor (issue)": None}
-    for c in configs[1:]:
+    predicted = {"plain": 1.0, "plain (a second copy)": 1.0, "floor (issue)": None}
+    for c in configs[2:]:
         frozen = c.name == "floor (ours)"
         predicted[c.name] = 1.0 + predicted_delta(c.model, inputs, device, frozen) / t_plain
-    results = {"timing": timing, "memory": memory, "predicted": predicted, "r_max": top}
+    results = {
+        "timing": timing,
+        "memory": memory,
+        "predicted": predicted,
+        "r_max": top,
+        "clock": "thread CPU time" if clock else "wall clock",
+    }
     if args.inference:
         low = next(c for c in configs if c.rank == top // 8)
         full = next(c for c in configs if c.rank == top)
@@ -396,11 +431,13 @@ def main(args: Args) -> dict:
                 "demodulated (from r_max/8)": lambda: forward_step(demod, batch, device),
             },
             args.rounds,
+            clock,
         )
     lines = report(args, results, device)
     if args.check_cost_model:
         lines += ["", "### Cost model against isolated layer timings", ""]
         lines += check_cost_model(base, batch, device, top)
+    lines += ["", f"benchmark wall time {time.perf_counter() - started:.0f} s"]
     text = "\n".join(lines)
     print(text)
     if args.markdown:
@@ -439,13 +476,14 @@ def report(args: Args, results: dict, device: torch.device) -> list[str]:
         f"## rank_step: preset {args.preset} (down_dims {preset['down_dims']}, "
         f"batch {preset['batch']}, horizon {preset['horizon']}), r_max = {results['r_max']}",
         "",
-        f"device {device.type} ({machine}), torch {torch.__version__}, "
-        f"{threads} thread(s), {args.rounds} rounds; "
-        f"plain step {timing['plain']['median_s'] * 1e3:.0f} ms (median)",
+        f"device {device.type} ({machine}), torch {torch.__version__}, {threads} thread(s), "
+        f"{args.rounds} rounds, timed by {results['clock']}; plain step "
+        f"{timing['plain']['median_s'] * 1e3:.0f} ms (median)",
         "",
-        "| configuration | step ms | ratio to plain (median) | 25-75% | predicted | "
-        "trainable | grad+Adam numbers | grad+Adam memory ratio | saved activations ratio |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| configuration | step ms | ratio to plain (median) | 25-75% | other clock | "
+        "best / best | predicted | trainable | grad+Adam numbers | grad+Adam memory | "
+        "saved activations |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, t in timing.items():
         mem = memory[name]
@@ -453,6 +491,7 @@ def report(args: Args, results: dict, device: torch.device) -> list[str]:
         state_numbers = mem["gradient_numbers"] + mem["optimizer_state_numbers"]
         lines.append(
             f"| {name} | {t['median_s'] * 1e3:.0f} | {t['ratio']:.3f} | {spread(t)} | "
+            f"{t['ratio_other']:.3f} | {t['best_ratio']:.3f} | "
             f"{'-' if pred is None else f'{pred:.3f}'} | {mem['trainable']:,} | "
             f"{state_numbers:,} | "
             f"{mem['grad_state_bytes'] / plain_mem['grad_state_bytes']:.3f} | "
@@ -461,11 +500,15 @@ def report(args: Args, results: dict, device: torch.device) -> list[str]:
     if "inference" in results:
         lines += [
             "",
-            "| inference (forward only, no grad) | ms | ratio to plain | 25-75% |",
-            "|---|---|---|---|",
+            "| inference (forward only, no grad) | ms | ratio to plain (median) | 25-75% | "
+            "other clock | best / best |",
+            "|---|---|---|---|---|---|",
         ]
         for name, t in results["inference"].items():
-            lines.append(f"| {name} | {t['median_s'] * 1e3:.1f} | {t['ratio']:.3f} | {spread(t)} |")
+            lines.append(
+                f"| {name} | {t['median_s'] * 1e3:.1f} | {t['ratio']:.3f} | {spread(t)} | "
+                f"{t['ratio_other']:.3f} | {t['best_ratio']:.3f} |"
+            )
     return lines
 
 

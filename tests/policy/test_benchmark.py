@@ -26,7 +26,7 @@ def test_rank_step_tiny_preset_accounting(tmp_path):
     res = bench.main(bench.Args(preset="tiny", rounds=1, warmup=0, markdown=str(out)))
     memory, timing, predicted = res["memory"], res["timing"], res["predicted"]
     assert res["r_max"] == 128
-    assert set(timing) == {"plain", "floor (issue)", "floor (ours)"} | {
+    assert set(timing) == {"plain", "plain (a second copy)", "floor (issue)", "floor (ours)"} | {
         f"{label} = {128 // d}"
         for label, d in (
             ("r_max", 1),
