@@ -17,9 +17,11 @@ configuration is its own copy of the same initial network:
 A training step is zero_grad, forward, MSE loss, backward, Adam step. Steps are interleaved
 ``plain, A, plain, B, plain, ...`` in rounds, and each configuration's ratio in a round is its
 time over the mean of the plain steps right before and after it; the table quotes the median
-over rounds (and the spread: the 25th-75th percentile). Memory is tensor accounting (exact,
-and the same on any device): gradients plus optimizer state, and the activations saved for
-backward. The cost model's prediction is the measured plain step plus, for each modulated
+over rounds (and the spread: the 25th-75th percentile). On a CPU with one thread the clock is
+the thread's CPU time (the wall-clock ratio is printed beside it), elsewhere wall-clock time.
+``plain (a second copy)`` is an A/A control that shows the measurement's noise. Memory is
+tensor accounting (exact, the same on any device): gradients plus optimizer state, and the
+activations saved for backward; on CUDA also ``torch.cuda.max_memory_allocated`` over a step. The cost model's prediction is the measured plain step plus, for each modulated
 layer, the model's estimate for its chosen path minus its estimate for the plain layer.
 """
 
@@ -215,10 +217,16 @@ def tensor_accounting(config: Config, batch: tuple[torch.Tensor, ...]) -> dict[s
         return t
 
     config.optimizer.zero_grad(set_to_none=True)
+    cuda = sample.device.type == "cuda"
+    if cuda:  # the peak of one step above what is held between steps
+        torch.cuda.synchronize(sample.device)
+        torch.cuda.reset_peak_memory_stats(sample.device)
+        held = torch.cuda.memory_allocated(sample.device)
     with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
         loss = nn.functional.mse_loss(config.model(sample, timestep, cond), target)
     loss.backward()
     config.optimizer.step()
+    peak = torch.cuda.max_memory_allocated(sample.device) - held if cuda else 0
     params = [p for g in config.optimizer.param_groups for p in g["params"]]
     grads = sum(p.grad.numel() for p in params if p.grad is not None)
     grad_bytes = sum(p.grad.numel() * p.grad.element_size() for p in params if p.grad is not None)
@@ -235,6 +243,7 @@ def tensor_accounting(config: Config, batch: tuple[torch.Tensor, ...]) -> dict[s
         "grad_state_bytes": grad_bytes + sum(v.numel() * v.element_size() for v in state),
         "gradient_numbers": grads,
         "activation_bytes": sum(saved.values()),
+        "cuda_peak_bytes": peak,
         "weight_bytes": sum(
             t.numel() * t.element_size()
             for t in [*config.model.parameters(), *config.model.buffers()]
@@ -482,8 +491,8 @@ def report(args: Args, results: dict, device: torch.device) -> list[str]:
         "",
         "| configuration | step ms | ratio to plain (median) | 25-75% | other clock | "
         "best / best | predicted | trainable | grad+Adam numbers | grad+Adam memory | "
-        "saved activations |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "saved activations |" + (" CUDA step peak |" if device.type == "cuda" else ""),
+        "|---|---|---|---|---|---|---|---|---|---|---|" + ("---|" if device.type == "cuda" else ""),
     ]
     for name, t in timing.items():
         mem = memory[name]
@@ -496,6 +505,11 @@ def report(args: Args, results: dict, device: torch.device) -> list[str]:
             f"{state_numbers:,} | "
             f"{mem['grad_state_bytes'] / plain_mem['grad_state_bytes']:.3f} | "
             f"{mem['activation_bytes'] / plain_mem['activation_bytes']:.3f} |"
+            + (
+                f" {mem['cuda_peak_bytes'] / plain_mem['cuda_peak_bytes']:.3f} |"
+                if device.type == "cuda"
+                else ""
+            )
         )
     if "inference" in results:
         lines += [

@@ -26,13 +26,14 @@ from torch import Tensor, nn
 
 from drift_policy.exceptions import InvalidRankError, NoModulatedLayerError
 from drift_policy.modulation import paths
+from drift_policy.modulation.adapted import AdaptedLayer
 from drift_policy.modulation.layer import Resplit, check_rank
 from drift_policy.modulation.modulate import replace_modules, select_targets
 from drift_policy.modulation.spec import LayerSpec
 from drift_policy.optim import rebind_optimizer
 
 
-class LoRALayer(nn.Module):
+class LoRALayer(AdaptedLayer):
     """A frozen Conv1d / ConvTranspose1d / Linear plus a trainable low-rank update."""
 
     def __init__(
@@ -79,18 +80,6 @@ class LoRALayer(nn.Module):
         self.register_parameter("down", nn.Parameter(down))
         self.register_parameter("bias", bias)
         self.rank.fill_(rank)
-
-    @property
-    def matrix_shape(self) -> tuple[int, int]:
-        return self.spec.matrix_shape
-
-    @property
-    def max_rank(self) -> int:
-        return self.spec.max_rank
-
-    @property
-    def current_rank(self) -> int:
-        return int(self.rank)
 
     def trainable_tensors(self) -> dict[str, nn.Parameter]:
         return {"up": self.up, "down": self.down}

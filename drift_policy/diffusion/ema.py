@@ -15,11 +15,9 @@ import copy
 import torch
 from torch import nn
 
-from drift_policy.lora import LoRALayer, lora_layers, merge_lora
-from drift_policy.modulation.layer import RankModulated
+from drift_policy.lora import lora_layers, merge_lora
+from drift_policy.modulation.adapted import AdaptedLayer
 from drift_policy.modulation.modulate import demodulate, modulated_layers
-
-_ADAPTED = (RankModulated, LoRALayer)
 
 
 def plain_copy(model: nn.Module) -> nn.Module:
@@ -76,12 +74,12 @@ class EMA:
             target = targets.get(name)
             if target is None:
                 raise ValueError(f"EMA: module {name!r} has no counterpart in the averaged copy")
-            if isinstance(module, _ADAPTED):
+            if isinstance(module, AdaptedLayer):
                 target.weight.lerp_(module.effective_weight().to(target.weight.dtype), weight)
                 if module.bias is not None:
                     target.bias.lerp_(module.bias, weight)
                 continue
-            if isinstance(target, _ADAPTED):
+            if isinstance(target, AdaptedLayer):
                 raise ValueError(f"EMA: module {name!r} differs in kind from its copy")
             for key, param in module.named_parameters(recurse=False):
                 getattr(target, key).lerp_(param, weight)

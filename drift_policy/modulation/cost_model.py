@@ -14,8 +14,9 @@ at length 4, about 60 at length 8 and 16; weight gradient 14-16 at length 4, 32-
 8, 57 at length 16; matrix products 71-79 at every size used here; Adam 4 ns per parameter.
 So convolution rates are scaled by ``min(1, length / saturation)``. The constants below are
 those fits; ``benchmarks/rank_step.py --check-cost-model`` times every path of every layer
-shape of a U-Net against the predictions. Only the ratios between constants matter for the
-choice. The CUDA constants are placeholders that were never measured (no GPU was
+shape of a U-Net against the predictions (on the cpu preset it picked the fastest path in 31 of
+42 layer-rank cases, its other picks costing 5 ms of a 2 s step). Only the ratios between
+constants matter for the choice. The CUDA constants are placeholders that were never measured (no GPU was
 available); they keep the choice sensible (weight gradients at full speed) but are not fits.
 """
 

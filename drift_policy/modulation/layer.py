@@ -29,6 +29,7 @@ from torch import Tensor, nn
 
 from drift_policy.exceptions import DriftPolicyError, InvalidRankError
 from drift_policy.modulation import paths
+from drift_policy.modulation.adapted import AdaptedLayer
 from drift_policy.modulation.cost_model import CostModel, default_cost_model
 from drift_policy.modulation.spec import LayerSpec
 
@@ -59,7 +60,7 @@ def check_rank(rank: object, where: str) -> int:
     return value
 
 
-class RankModulated(nn.Module):
+class RankModulated(AdaptedLayer):
     """A rank-modulated Conv1d / ConvTranspose1d / Linear (build with :meth:`from_layer`)."""
 
     def __init__(
@@ -93,18 +94,6 @@ class RankModulated(nn.Module):
         return cls(spec, layer.weight, layer.bias, name)
 
     # -- shape and rank -------------------------------------------------------------------
-
-    @property
-    def matrix_shape(self) -> tuple[int, int]:
-        return self.spec.matrix_shape
-
-    @property
-    def max_rank(self) -> int:
-        return self.spec.max_rank
-
-    @property
-    def current_rank(self) -> int:
-        return int(self.rank)
 
     @property
     def is_dense(self) -> bool:
@@ -351,7 +340,8 @@ class RankModulated(nn.Module):
             weight = self._cached_weight()
             return paths.frozen_dense(spec, x, weight, self.bias, output_padding)
         compute = paths.COMPUTE[self.choose_path(x)]
-        return compute(spec, x, self.w_frozen, self.u, self.s, self.vh, self.bias, output_padding)
+        factors = paths.Factors(self.w_frozen, self.u, self.s, self.vh)
+        return compute(spec, x, factors, self.bias, output_padding)
 
     # -- back to a plain layer ------------------------------------------------------------
 

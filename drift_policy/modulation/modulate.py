@@ -10,7 +10,7 @@ take them out again.
 from __future__ import annotations
 
 import fnmatch
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 
 import torch
 from torch import nn
@@ -22,6 +22,7 @@ from drift_policy.exceptions import (
     NoModulatedLayerError,
     UnsupportedLayerError,
 )
+from drift_policy.modulation.adapted import AdaptedLayer
 from drift_policy.modulation.layer import PATH_CHOICES, RankModulated, Resplit, check_rank
 from drift_policy.modulation.spec import SUPPORTED_TYPES
 from drift_policy.optim import MomentPolicy, check_optimizer, rebind_optimizer
@@ -71,9 +72,7 @@ def _is_excluded(name: str, patterns: tuple[str, ...]) -> bool:
 
 def _adapted_layers(model: nn.Module) -> list[str]:
     """Names of layers already adapted by this package (rank modulation or LoRA)."""
-    from drift_policy.lora import LoRALayer
-
-    return [n for n, m in model.named_modules() if isinstance(m, (RankModulated, LoRALayer))]
+    return [n for n, m in model.named_modules() if isinstance(m, AdaptedLayer)]
 
 
 def replace_modules(model: nn.Module, replacements: dict[int, nn.Module]) -> nn.Module:
@@ -161,6 +160,28 @@ def _require_layers(model: nn.Module, caller: str) -> list[tuple[str, RankModula
     return found
 
 
+def _resplit(
+    found: list[tuple[str, RankModulated]],
+    operation: Callable[[RankModulated], Resplit | None],
+    optimizer: torch.optim.Optimizer | None,
+    moments: MomentPolicy,
+) -> list[Resplit]:
+    """Apply ``operation`` to every layer, then rebind ``optimizer`` (checked beforehand, so
+    that a bad optimizer changes nothing)."""
+    if optimizer is not None:
+        tensors = [t for _, layer in found for t in layer.trainable_tensors().values()]
+        check_optimizer(optimizer, moments, tensors)
+    changes = []
+    for name, layer in found:
+        change = operation(layer)
+        if change is not None:
+            change.name = name
+            changes.append(change)
+    if optimizer is not None:
+        rebind_optimizer(optimizer, changes, moments)
+    return changes
+
+
 def max_rank(model: nn.Module) -> int:
     """The largest full rank min(m, n) over the model's rank-modulated layers."""
     return max(layer.max_rank for _, layer in _require_layers(model, "max_rank"))
@@ -190,17 +211,7 @@ def set_rank(
     top = max(layer.max_rank for _, layer in found)
     if value > top:
         raise InvalidRankError(f"set_rank: rank {value} is above the largest layer rank {top}")
-    if optimizer is not None:
-        check_optimizer(optimizer, moments)
-    changes = []
-    for name, layer in found:
-        change = layer.set_rank(value, force=force)
-        if change is not None:
-            change.name = name
-            changes.append(change)
-    if optimizer is not None:
-        rebind_optimizer(optimizer, changes, moments)
-    return changes
+    return _resplit(found, lambda layer: layer.set_rank(value, force=force), optimizer, moments)
 
 
 def reorthonormalize(
@@ -212,17 +223,7 @@ def reorthonormalize(
     (the paper's appendix variant, meant to run after each optimizer step; it is slower and
     the paper saw no gain). The optimizer is rebound like after a rank change."""
     found = _require_layers(model, "reorthonormalize")
-    if optimizer is not None:
-        check_optimizer(optimizer, moments)
-    changes = []
-    for name, layer in found:
-        change = layer.reorthonormalize()
-        if change is not None:
-            change.name = name
-            changes.append(change)
-    if optimizer is not None:
-        rebind_optimizer(optimizer, changes, moments)
-    return changes
+    return _resplit(found, RankModulated.reorthonormalize, optimizer, moments)
 
 
 def trainable_count(model: nn.Module) -> int:

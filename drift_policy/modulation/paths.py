@@ -27,12 +27,23 @@ added outside the convolution (:func:`bias_outside`).
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 from torch import Tensor
 
 from drift_policy.modulation.spec import LayerSpec
 
 PATHS = ("reference", "split", "split_gemm", "merged")
+
+
+class Factors(NamedTuple):
+    """A factored layer's weight: ``w_frozen + u diag(s) vh``."""
+
+    w_frozen: Tensor
+    u: Tensor
+    s: Tensor
+    vh: Tensor
 
 
 def bias_outside(spec: LayerSpec, x: Tensor, bias: Tensor | None) -> bool:
@@ -71,31 +82,25 @@ def recompose(w_frozen: Tensor, u: Tensor, s: Tensor, vh: Tensor) -> Tensor:
 def reference(
     spec: LayerSpec,
     x: Tensor,
-    w_frozen: Tensor,
-    u: Tensor,
-    s: Tensor,
-    vh: Tensor,
+    f: Factors,
     bias: Tensor | None,
     output_padding: int | None = None,
 ) -> Tensor:
     """Recompose the weight, then one ordinary layer call."""
-    weight = recompose(w_frozen, u, s, vh).view(spec.weight_shape)
+    weight = recompose(*f).view(spec.weight_shape)
     return spec.dense(x, weight, bias, output_padding)
 
 
 def split(
     spec: LayerSpec,
     x: Tensor,
-    w_frozen: Tensor,
-    u: Tensor,
-    s: Tensor,
-    vh: Tensor,
+    f: Factors,
     bias: Tensor | None,
     output_padding: int | None = None,
 ) -> Tensor:
     """Dense frozen part (no weight gradient) plus the trainable part run factorised."""
-    frozen = frozen_dense(spec, x, w_frozen.view(spec.weight_shape), bias, output_padding)
-    return frozen + spec.factorised(x, u * s, vh, output_padding)
+    frozen = frozen_dense(spec, x, f.w_frozen.view(spec.weight_shape), bias, output_padding)
+    return frozen + spec.factorised(x, f.u * f.s, f.vh, output_padding)
 
 
 def _padding(spec: LayerSpec) -> tuple[int, int]:
@@ -178,35 +183,29 @@ class _SplitGemm(torch.autograd.Function):
 def split_gemm(
     spec: LayerSpec,
     x: Tensor,
-    w_frozen: Tensor,
-    u: Tensor,
-    s: Tensor,
-    vh: Tensor,
+    f: Factors,
     bias: Tensor | None,
     output_padding: int | None = None,
 ) -> Tensor:
     """:class:`_SplitGemm` for Conv1d layers (other kinds use :func:`split`)."""
     if spec.kind != "conv1d" or not spec.factorisable:
-        return split(spec, x, w_frozen, u, s, vh, bias, output_padding)
+        return split(spec, x, f, bias, output_padding)
     if x.dim() == 2:  # an unbatched (C, L) input
-        return split_gemm(spec, x.unsqueeze(0), w_frozen, u, s, vh, bias).squeeze(0)
+        return split_gemm(spec, x.unsqueeze(0), f, bias).squeeze(0)
     left, right = _padding(spec)
     if spec.padding_mode == "zeros" and left == right:
-        y = _SplitGemm.apply(x, w_frozen, u, s, vh, spec, left, left)
+        y = _SplitGemm.apply(x, *f, spec, left, left)
     else:  # padding modes and asymmetric "same": pad explicitly, autograd handles F.pad
         mode = "constant" if spec.padding_mode == "zeros" else spec.padding_mode
         xp = torch.nn.functional.pad(x, (left, right), mode=mode)
-        y = _SplitGemm.apply(xp, w_frozen, u, s, vh, spec, 0, 0)
+        y = _SplitGemm.apply(xp, *f, spec, 0, 0)
     return y if bias is None else add_bias(spec, y, bias)
 
 
 def merged(
     spec: LayerSpec,
     x: Tensor,
-    w_frozen: Tensor,
-    u: Tensor,
-    s: Tensor,
-    vh: Tensor,
+    f: Factors,
     bias: Tensor | None,
     output_padding: int | None = None,
 ) -> Tensor:
@@ -214,9 +213,9 @@ def merged(
     gradient); the factor gradients come from the factorised trainable part evaluated on a
     detached input, whose value is subtracted again so that it adds exactly zero."""
     with torch.no_grad():
-        weight = recompose(w_frozen, u, s, vh).view(spec.weight_shape)
+        weight = recompose(*f).view(spec.weight_shape)
     y = frozen_dense(spec, x, weight, bias, output_padding)
-    trainable = spec.factorised(x.detach(), u * s, vh, output_padding)
+    trainable = spec.factorised(x.detach(), f.u * f.s, f.vh, output_padding)
     return y + (trainable - trainable.detach())
 
 

@@ -72,3 +72,15 @@ def conv_net(dtype=torch.float64, seed=0) -> nn.Sequential:
         nn.ConvTranspose1d(16, 12, 4, stride=2, padding=1),
         nn.Conv1d(12, 4, 1),
     ).to(dtype)
+
+
+def optimize(optimizer: torch.optim.Optimizer, loss_fn, steps: int) -> list[float]:
+    """``steps`` real optimizer steps on ``loss_fn()``; returns the losses."""
+    losses = []
+    for _ in range(steps):
+        optimizer.zero_grad()
+        loss = loss_fn()
+        loss.backward()
+        optimizer.step()
+        losses.append(loss.item())
+    return losses

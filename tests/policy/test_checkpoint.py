@@ -6,7 +6,14 @@ import io
 
 import pytest
 import torch
-from policy_helpers import diffusers_inputs, make_diffusers_unet, make_unet, rel_err, unet_inputs
+from policy_helpers import (
+    diffusers_inputs,
+    make_diffusers_unet,
+    make_unet,
+    optimize,
+    rel_err,
+    unet_inputs,
+)
 from torch import nn
 
 import drift_policy as dp
@@ -25,10 +32,7 @@ def test_round_trip_into_a_fresh_model_at_another_rank(rank):
     dp.modulate(model, rank=rank)
     opt = torch.optim.Adam(model.parameters(), lr=1e-2)
     inputs = unet_inputs()
-    for _ in range(2):
-        opt.zero_grad()
-        model(*inputs).square().mean().backward()
-        opt.step()
+    optimize(opt, lambda: model(*inputs).square().mean(), 2)
     state = _save_load(model.state_dict())
     assert all(state[f"{n}.rank"].item() == min(rank, m) for n, (_, m) in dp.ranks(model).items())
     fresh = make_unet(seed=3)  # other weights

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from policy_helpers import rel_err
+from policy_helpers import optimize, rel_err
 from torch import nn
 
 import drift_policy as dp
@@ -37,10 +37,7 @@ def test_frozen_part_stays_smallest_after_training_and_resplit():
     _conv, layer = _layer(6)
     opt = torch.optim.SGD(layer.parameters(), lr=0.5)
     x = torch.randn(8, 5, 10, dtype=torch.float64)
-    for _ in range(5):
-        opt.zero_grad()
-        (layer(x) ** 2).mean().backward()
-        opt.step()
+    optimize(opt, lambda: (layer(x) ** 2).mean(), 5)
     effective = layer.effective_weight().detach().reshape(12, -1)
     for rank in (3, 9):
         layer.set_rank(rank)
@@ -90,10 +87,7 @@ def test_reorthonormalize_keeps_weights_and_restores_orthonormality():
     _, layer = _layer(5)
     opt = torch.optim.Adam(layer.parameters(), lr=0.05)
     x = torch.randn(4, 5, 10, dtype=torch.float64)
-    for _ in range(10):
-        opt.zero_grad()
-        (layer(x).sin() ** 2).mean().backward()
-        opt.step()
+    optimize(opt, lambda: (layer(x).sin() ** 2).mean(), 10)
     eye = torch.eye(5, dtype=torch.float64)
     assert not torch.allclose(layer.u.t() @ layer.u, eye, atol=1e-4)  # training drifted
     before = layer.effective_weight().detach().clone()

@@ -5,7 +5,14 @@ from __future__ import annotations
 
 import pytest
 import torch
-from policy_helpers import diffusers_inputs, make_diffusers_unet, make_unet, rel_err, unet_inputs
+from policy_helpers import (
+    diffusers_inputs,
+    make_diffusers_unet,
+    make_unet,
+    optimize,
+    rel_err,
+    unet_inputs,
+)
 from torch import nn
 
 import drift_policy as dp
@@ -39,13 +46,7 @@ def test_only_adapters_and_biases_train_and_base_stays_fixed():
     base = {n: layer.base_weight.clone() for n, layer in dp.lora_layers(model)}
     opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=1e-2)
     inputs = unet_inputs()
-    losses = []
-    for _ in range(5):
-        opt.zero_grad()
-        loss = model(*inputs).square().mean()
-        loss.backward()
-        opt.step()
-        losses.append(loss.item())
+    losses = optimize(opt, lambda: model(*inputs).square().mean(), 5)
     assert losses[-1] < losses[0]
     for name, layer in dp.lora_layers(model):
         assert torch.equal(layer.base_weight, base[name])
@@ -76,10 +77,7 @@ def test_merge_and_reinject_preserve_outputs_and_reset_optimizer_state():
     inputs = unet_inputs()
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.Adam(params, lr=1e-2)
-    for _ in range(3):
-        opt.zero_grad()
-        model(*inputs).square().mean().backward()
-        opt.step()
+    optimize(opt, lambda: model(*inputs).square().mean(), 3)
     with torch.no_grad():
         y = model(*inputs)
     dp.set_lora_rank(model, 2, optimizer=opt, generator=torch.Generator().manual_seed(0))

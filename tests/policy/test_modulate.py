@@ -201,6 +201,23 @@ def test_paper_size_unet_has_r_max_2048():
     assert max(min(s[0] * s[2], s[1]) for s in shapes) == 4096
 
 
+@pytest.mark.parametrize("rank", [1, 9, 40])
+def test_model_trainable_count_matches_the_formula(rank):
+    model = make_unet((16, 32, 64))
+    total = dp.trainable_count(model)
+    weights = sum(m.weight.numel() for m in model.modules() if isinstance(m, nn.Conv1d))
+    dp.modulate(model, rank=rank)
+    expected = total - weights
+    for _, layer in dp.modulated_layers(model):
+        m, n = layer.matrix_shape
+        r = min(rank, layer.max_rank)
+        expected += m * n if r == layer.max_rank else r * (m + n + 1)
+    assert dp.trainable_count(model) == expected
+    assert sum(layer.trainable_count() for _, layer in dp.modulated_layers(model)) == expected - (
+        total - weights - sum(layer.bias.numel() for _, layer in dp.modulated_layers(model))
+    )
+
+
 def test_full_rank_keeps_the_parameter_objects():
     model = make_unet()
     before = {id(p) for p in model.parameters()}

@@ -6,7 +6,7 @@ import copy
 
 import pytest
 import torch
-from policy_helpers import make_unet, rel_err, unet_inputs
+from policy_helpers import make_unet, optimize, rel_err, unet_inputs
 from torch import nn
 
 import drift_policy as dp
@@ -94,10 +94,7 @@ def test_adam_first_moments_carried_exactly_dense_to_factors_and_down():
     net = nn.Sequential(layer)
     opt = torch.optim.Adam(net.parameters(), lr=1e-14, betas=BETAS)  # weights do not move
     k = 7
-    for _ in range(k):
-        opt.zero_grad()
-        _linear_loss(layer, target).backward()
-        opt.step()
+    optimize(opt, lambda: _linear_loss(layer, target), k)
     dp.set_rank(net, 5, optimizer=opt)
     true = _grad_at(layer, target)
     for key, param in layer.trainable_tensors().items():
@@ -108,10 +105,7 @@ def test_adam_first_moments_carried_exactly_dense_to_factors_and_down():
         m_hat = state["exp_avg"] / (1 - BETAS[0] ** k)
         v_hat = state["exp_avg_sq"] / (1 - BETAS[1] ** k)
         assert (v_hat >= m_hat.square() * (1 - 1e-12)).all(), key
-    for _ in range(k):
-        opt.zero_grad()
-        _linear_loss(layer, target).backward()
-        opt.step()
+    optimize(opt, lambda: _linear_loss(layer, target), k)
     dp.set_rank(net, 2, optimizer=opt)
     true = _grad_at(layer, target)
     for key, param in layer.trainable_tensors().items():
@@ -123,10 +117,7 @@ def test_sgd_momentum_carried_exactly():
     layer, target = _linear_loss_layer(1)
     net = nn.Sequential(layer)
     opt = torch.optim.SGD(net.parameters(), lr=1e-14, momentum=0.5)
-    for _ in range(4):
-        opt.zero_grad()
-        _linear_loss(layer, target).backward()
-        opt.step()
+    optimize(opt, lambda: _linear_loss(layer, target), 4)
     dp.set_rank(net, 4, optimizer=opt)
     true = _grad_at(layer, target)
     scale = sum(0.5**i for i in range(4))
@@ -217,6 +208,18 @@ def test_unknown_state_raises_before_any_change():
     assert dp.ranks(model) == before
     dp.set_rank(model, 4, optimizer=opt, moments="reset")
     assert all(r == min(4, m) for r, m in dp.ranks(model).values())
+
+
+def test_unknown_state_elsewhere_does_not_block_rank_changes():
+    model = make_unet()
+    dp.modulate(model)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    _train(model, opt, 1, unet_inputs())
+    norm = model.mid[0].conv1[1].weight  # a GroupNorm weight: never re-split
+    opt.state[norm]["odd"] = torch.zeros_like(norm)
+    dp.set_rank(model, 4, optimizer=opt)
+    assert "odd" in opt.state[norm]
+    assert max(r for r, _ in dp.ranks(model).values()) == 4
 
 
 def test_layers_outside_the_optimizer_stay_outside():

@@ -68,7 +68,7 @@ def test_reference_gradients_against_finite_differences(name):
     for path in paths.PATHS if spec.factorisable else ("reference",):
 
         def f(x, u, s, vh, b, path=path):
-            return paths.COMPUTE[path](spec, x, frozen, u, s, vh, b)
+            return paths.COMPUTE[path](spec, x, paths.Factors(frozen, u, s, vh), b)
 
         args = (
             x,

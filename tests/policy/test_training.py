@@ -11,6 +11,7 @@ from policy_helpers import (
     diffusers_inputs,
     make_diffusers_unet,
     make_unet,
+    optimize,
 )
 
 import drift_policy as dp
@@ -37,13 +38,7 @@ def test_adam_steps_lower_the_loss_at_reduced_rank(path):
     assert len(frozen) >= 10
     sample, t, cond, noise = _denoising_batch()
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
-    losses = []
-    for _ in range(12):
-        opt.zero_grad()
-        loss = (model(sample, t, cond) - noise).square().mean()
-        loss.backward()
-        opt.step()
-        losses.append(loss.item())
+    losses = optimize(opt, lambda: (model(sample, t, cond) - noise).square().mean(), 12)
     assert losses[-1] < 0.7 * losses[0], losses
     for name, layer in dp.modulated_layers(model):
         if name in frozen:
@@ -76,11 +71,5 @@ def test_diffusers_unet_trains_at_reduced_rank():
     x, t = diffusers_inputs(dtype=torch.float32)
     target = torch.zeros_like(x)
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
-    losses = []
-    for _ in range(10):
-        opt.zero_grad()
-        loss = (model(x, t).sample - target).square().mean()
-        loss.backward()
-        opt.step()
-        losses.append(loss.item())
+    losses = optimize(opt, lambda: (model(x, t).sample - target).square().mean(), 10)
     assert losses[-1] < 0.7 * losses[0], losses
