@@ -21,8 +21,9 @@ over rounds (and the spread: the 25th-75th percentile). On a CPU with one thread
 the thread's CPU time (the wall-clock ratio is printed beside it), elsewhere wall-clock time.
 ``plain (a second copy)`` is an A/A control that shows the measurement's noise. Memory is
 tensor accounting (exact, the same on any device): gradients plus optimizer state, and the
-activations saved for backward; on CUDA also ``torch.cuda.max_memory_allocated`` over a step. The cost model's prediction is the measured plain step plus, for each modulated
-layer, the model's estimate for its chosen path minus its estimate for the plain layer.
+activations saved for backward; on CUDA also ``torch.cuda.max_memory_allocated`` over a
+step. The cost model's prediction is the measured plain step plus, for each modulated layer,
+the model's estimate for its chosen path minus its estimate for the plain layer.
 """
 
 from __future__ import annotations

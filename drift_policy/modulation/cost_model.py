@@ -16,8 +16,9 @@ So convolution rates are scaled by ``min(1, length / saturation)``. The constant
 those fits; ``benchmarks/rank_step.py --check-cost-model`` times every path of every layer
 shape of a U-Net against the predictions (on the cpu preset it picked the fastest path in 31 of
 42 layer-rank cases, its other picks costing 5 ms of a 2 s step). Only the ratios between
-constants matter for the choice. The CUDA constants are placeholders that were never measured (no GPU was
-available); they keep the choice sensible (weight gradients at full speed) but are not fits.
+constants matter for the choice. The CUDA constants are placeholders that were never measured
+(no GPU was available); they keep the choice sensible (weight gradients at full speed) but are
+not fits.
 """
 
 from __future__ import annotations
