@@ -175,3 +175,28 @@ def test_input_errors():
         unfitted.compute_loss({"obs": obs, "action": action})
     with pytest.raises(ValueError, match="exceeds pred_horizon"):
         PolicyConfig(action_dim=2, obs_shapes={"s": (2,)}, obs_horizon=10)
+
+
+def test_observation_encoder_mlp_and_cnn_shapes_and_gradients():
+    from drift_policy.diffusion import ObservationEncoder
+
+    enc = ObservationEncoder(
+        {"state": (5,), "wrist": (3, 12, 12)},
+        obs_horizon=2,
+        state_feature_dim=7,
+        image_feature_dim=9,
+        image_widths=(8, 16),
+    )
+    assert enc.feature_dim == 16 and enc.out_dim == 32
+    obs = {"state": torch.randn(4, 2, 5), "wrist": torch.rand(4, 2, 3, 12, 12) * 2 - 1}
+    out = enc(obs)
+    assert out.shape == (4, 32)
+    out.square().sum().backward()
+    assert all(p.grad is not None for p in enc.parameters())
+    # Per-sample: changing one sample's image changes only that sample's features.
+    other = {"state": obs["state"], "wrist": obs["wrist"].clone()}
+    other["wrist"][1] = 0.0
+    changed = (enc(other) - enc(obs)).abs().sum(1).detach()
+    assert changed[1] > 0 and torch.all(changed[[0, 2, 3]] == 0)
+    with pytest.raises(ValueError, match="shape"):
+        ObservationEncoder({"depth": (1, 4)}, obs_horizon=2)
