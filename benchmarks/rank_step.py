@@ -491,14 +491,14 @@ def report(args: Args, results: dict, device: torch.device) -> list[str]:
         f"{timing['plain']['median_s'] * 1e3:.0f} ms (median)",
         "",
         "| configuration | step ms | ratio to plain (median) | 25-75% | other clock | "
-        "best / best | predicted | trainable | grad+Adam numbers | grad+Adam memory | "
+        "best / best | predicted | trainable | optimizer-state numbers | grad+Adam memory | "
         "saved activations |" + (" CUDA step peak |" if device.type == "cuda" else ""),
         "|---|---|---|---|---|---|---|---|---|---|---|" + ("---|" if device.type == "cuda" else ""),
     ]
     for name, t in timing.items():
         mem = memory[name]
         pred = predicted.get(name)
-        state_numbers = mem["gradient_numbers"] + mem["optimizer_state_numbers"]
+        state_numbers = mem["optimizer_state_numbers"]
         lines.append(
             f"| {name} | {t['median_s'] * 1e3:.0f} | {t['ratio']:.3f} | {spread(t)} | "
             f"{t['ratio_other']:.3f} | {t['best_ratio']:.3f} | "
