@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import copy
 import dataclasses
+import os
 import platform
 import statistics
 import time
@@ -447,7 +448,12 @@ def main(args: Args) -> dict:
     if args.check_cost_model:
         lines += ["", "### Cost model against isolated layer timings", ""]
         lines += check_cost_model(base, batch, device, top)
-    lines += ["", f"benchmark wall time {time.perf_counter() - started:.0f} s"]
+    load = " / ".join(f"{v:.2f}" for v in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
+    lines += [
+        "",
+        f"benchmark wall time {time.perf_counter() - started:.0f} s; "
+        f"load average at the end (1 / 5 / 15 min): {load}",
+    ]
     text = "\n".join(lines)
     print(text)
     if args.markdown:
