@@ -22,11 +22,16 @@ __version__ = "0.1.0"
 
 MAX_EPISODE_STEPS = 500
 
-ENV_IDS = ("DriftMVS-PickPlace-v0",)
+ENV_IDS = ("DriftMVS-PickPlace-v0", "DriftMVS-Microwave-v0")
 
 _gym.register(
     id="DriftMVS-PickPlace-v0",
     entry_point="drift_envs.tasks.pick_place:PickPlaceEnv",
+    max_episode_steps=MAX_EPISODE_STEPS,
+)
+_gym.register(
+    id="DriftMVS-Microwave-v0",
+    entry_point="drift_envs.tasks.microwave:MicrowaveEnv",
     max_episode_steps=MAX_EPISODE_STEPS,
 )
 

@@ -67,9 +67,12 @@ class MVSEnv(gym.Env[dict, np.ndarray]):
             raise InvalidArgumentError(f"task must be a drift_envs Task, got {type(task).__name__}")
         self.task = task
         self.obs_type = _check_choice("obs_type", obs_type, OBS_TYPES)
+        # Heights are bounded relative to the rails' base (a counter task raises them).
+        rail_height = task.layout.rail_height
         self.action_layout: ActionLayout = ACTION_LAYOUTS[
             _check_choice("action_space", action_space, tuple(ACTION_LAYOUTS))
-        ]
+        ].raised(rail_height)
+        self.agent_pos_layout: ActionLayout = AGENT_POS.raised(rail_height)
         self.width = _check_positive_int("width", width)
         self.height = _check_positive_int("height", height)
         self.render_width = _check_positive_int("render_width", render_width)
@@ -133,7 +136,7 @@ class MVSEnv(gym.Env[dict, np.ndarray]):
     # ----------------------------------------------------------------------------- spaces
 
     def _make_observation_space(self) -> spaces.Dict:
-        agent_pos = spaces.Box(-np.inf, np.inf, (AGENT_POS.dim,), np.float32)
+        agent_pos = spaces.Box(-np.inf, np.inf, (self.agent_pos_layout.dim,), np.float32)
         pixels = spaces.Dict(
             {scene.CAMERA_NAME: spaces.Box(0, 255, (self.height, self.width, 3), np.uint8)}
         )
@@ -328,7 +331,9 @@ class MVSEnv(gym.Env[dict, np.ndarray]):
         if self.obs_type != "state":
             obs["pixels"] = {scene.CAMERA_NAME: self.render_viewpoint()}
         if self.obs_type != "pixels":
-            obs["agent_pos"] = AGENT_POS.to_normalised(self.agent_pos_physical()).astype(np.float32)
+            obs["agent_pos"] = self.agent_pos_layout.to_normalised(
+                self.agent_pos_physical()
+            ).astype(np.float32)
         if self.obs_type == "state":
             obs["environment_state"] = self.task.environment_state(self.model, self.data).astype(
                 np.float32

@@ -81,3 +81,43 @@ def level_look_at(eye: np.ndarray, point: np.ndarray) -> np.ndarray:
     z_axis = -gaze
     y_axis = np.cross(z_axis, right)
     return np.column_stack([right, y_axis, z_axis])
+
+
+def rotation_vector(rot: np.ndarray) -> np.ndarray:
+    """The axis times the angle (rad, in [0, pi]) of the rotation matrix ``rot``."""
+    rot = np.asarray(rot, dtype=float)
+    angle = float(np.arccos(np.clip((np.trace(rot) - 1.0) / 2.0, -1.0, 1.0)))
+    if angle < 1e-9:
+        return np.zeros(3)
+    if angle > np.pi - 1e-4:  # sin(angle) vanishes: take the axis from R = 2 a a^T - I
+        outer = 0.5 * (rot + np.eye(3))
+        i = int(np.argmax(np.diag(outer)))
+        axis = outer[:, i] / np.sqrt(outer[i, i])
+        return angle * axis / np.linalg.norm(axis)
+    axis = np.array([rot[2, 1] - rot[1, 2], rot[0, 2] - rot[2, 0], rot[1, 0] - rot[0, 1]])
+    return angle * axis / (2.0 * np.sin(angle))
+
+
+def rotation_from_vector(vector: np.ndarray) -> np.ndarray:
+    """The rotation by ``|vector|`` rad about ``vector`` (Rodrigues' formula)."""
+    vector = np.asarray(vector, dtype=float)
+    angle = float(np.linalg.norm(vector))
+    if angle < 1e-12:
+        return np.eye(3)
+    k = vector / angle
+    cross = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + np.sin(angle) * cross + (1.0 - np.cos(angle)) * cross @ cross
+
+
+def rotation_angle(a: np.ndarray, b: np.ndarray) -> float:
+    """The angle (rad) of the rotation that takes orientation ``a`` to ``b``."""
+    return float(np.linalg.norm(rotation_vector(np.asarray(a).T @ np.asarray(b))))
+
+
+def rotate_towards(current: np.ndarray, goal: np.ndarray, max_angle: float) -> np.ndarray:
+    """``current`` turned towards ``goal`` by at most ``max_angle`` rad (along the geodesic)."""
+    step = rotation_vector(np.asarray(current).T @ np.asarray(goal))
+    angle = float(np.linalg.norm(step))
+    if angle > max_angle:
+        step *= max_angle / angle
+    return np.asarray(current) @ rotation_from_vector(step)

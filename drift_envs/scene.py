@@ -103,6 +103,8 @@ def build_spec(scene_file: str, layout: Layout = Layout()) -> mujoco.MjSpec:
         (CAMERA_BIT, GRIPPER_BIT),
     )  # fmt: skip
     spec.camera(CAMERA_ARM + CAMERA_NAME).name = CAMERA_NAME
+    overview = spec.camera(OVERVIEW_CAMERA)
+    overview.pos = overview.pos + np.array([0.0, 0.0, z])  # it rises with the rails
     return spec
 
 

@@ -40,6 +40,14 @@ class ActionLayout:
     def to_normalised(self, physical: np.ndarray) -> np.ndarray:
         return 2.0 * (np.asarray(physical, dtype=float) - self.low) / (self.high - self.low) - 1.0
 
+    def raised(self, height: float) -> ActionLayout:
+        """The same layout with its world-z bounds (TCP and camera) shifted up by ``height``:
+        the bounds of a scene whose rails stand on a counter ``height`` m high."""
+        if height == 0.0:
+            return self
+        shift = np.array([height if label in _Z_LABELS else 0.0 for label in self.labels])
+        return ActionLayout(self.name, self.labels, self.low + shift, self.high + shift)
+
 
 def _layout(name: str, rows: list[tuple[str, float, float]]) -> ActionLayout:
     return ActionLayout(
@@ -50,6 +58,7 @@ def _layout(name: str, rows: list[tuple[str, float, float]]) -> ActionLayout:
     )
 
 
+_Z_LABELS = ("tcp_z", "camera_z")
 _TCP = [("tcp_x", 0.1, 0.8), ("tcp_y", -0.5, 0.5), ("tcp_z", 0.0, 0.6)]
 _TCP_EULER = [("tcp_roll", -PI, PI), ("tcp_pitch", -PI, PI), ("tcp_yaw", -PI, PI)]
 _CAMERA = [("camera_x", 0.35, 1.1), ("camera_y", -0.6, 0.6), ("camera_z", 0.15, 0.9)]

@@ -23,15 +23,21 @@ if TYPE_CHECKING:
 
 @dataclass
 class ExpertCommand:
-    """A top-down gripper pose turned by ``yaw``, a camera position and an opening."""
+    """A gripper pose, a camera position and an opening.
+
+    The orientation is given by the action spaces' Euler angles relative to the top-down
+    grasp: a top-down grasp turned by ``yaw`` leaves ``roll`` and ``pitch`` at zero.
+    """
 
     tcp_pos: np.ndarray
     yaw: float
     camera_pos: np.ndarray
     opening: float
+    roll: float = 0.0
+    pitch: float = 0.0
 
     def euler(self) -> np.ndarray:
-        return np.array([0.0, 0.0, self.yaw])
+        return np.array([self.roll, self.pitch, self.yaw])
 
 
 def make_joint_ik(env: MVSEnv) -> IKBackend:

@@ -8,6 +8,7 @@ import numpy as np
 
 from drift_envs import scene
 from drift_envs.experts.commands import ExpertCommand, command_to_action, make_joint_ik
+from drift_envs.experts.contacts import PadContacts
 from drift_envs.tasks.pick_place import CUBE_HALF
 
 if TYPE_CHECKING:
@@ -54,9 +55,7 @@ class PickPlaceExpert:
     def __init__(self, env: PickPlaceEnv):
         self.env = env
         self.task = env.task
-        model = env.model
-        self._pads = {model.geom(name).id for name in scene.PAD_GEOMS}
-        self._cube_geom = self.task.cube_geom
+        self._contacts = PadContacts(env)
         self._joint_ik = make_joint_ik(env) if env.action_layout.name == "joint" else None
         self.reset()
 
@@ -72,14 +71,7 @@ class PickPlaceExpert:
 
     def grasped(self) -> bool:
         """Both finger pads touch the cube."""
-        d = self.env.data
-        touching = set()
-        for g1, g2 in zip(d.contact.geom1[: d.ncon], d.contact.geom2[: d.ncon], strict=True):
-            if g1 == self._cube_geom and g2 in self._pads:
-                touching.add(g2)
-            elif g2 == self._cube_geom and g1 in self._pads:
-                touching.add(g1)
-        return len(touching) == 2
+        return self._contacts.both(self.task.cube_geom)
 
     # ------------------------------------------------------------------------- policy
 

@@ -1,9 +1,14 @@
-"""Helpers for the environment tests (actions from physical targets)."""
+"""Helpers for the environment tests (actions from physical targets, expert rollouts)."""
 
 from __future__ import annotations
 
+import gymnasium as gym
+import mujoco
 import numpy as np
 
+import drift_envs
+from drift_envs import scene
+from drift_envs.mvs_env import MVSEnv
 from drift_envs.tasks.pick_place import PickPlaceEnv
 
 
@@ -23,3 +28,38 @@ def reduced_action(
     cam = env.camera_pose()[0] if camera is None else np.asarray(camera)
     physical = np.concatenate([tcp, euler, cam, [opening]])
     return env.action_layout.to_normalised(physical).astype(np.float32)
+
+
+def finish(env: gym.Env, expert, limit: int = 500) -> bool:
+    """Let the expert act until the episode ends or ``limit`` steps; return the success."""
+    for _ in range(limit):
+        _, _, terminated, truncated, info = env.step(expert.act())
+        if terminated or truncated:
+            return bool(info["is_success"])
+    return False
+
+
+def expert_success_rate(env_id: str, action_space: str, seeds: range) -> float:
+    """The scripted expert's success rate from reset over ``seeds`` (state observations)."""
+    env = gym.make(env_id, obs_type="state", action_space=action_space)
+    expert = drift_envs.make_expert(env)
+    successes = []
+    for seed in seeds:
+        env.reset(seed=seed)
+        expert.reset()
+        successes.append(finish(env, expert))
+    env.close()
+    return float(np.mean(successes))
+
+
+def pad_centroids(env: MVSEnv, renderer: mujoco.Renderer) -> list[tuple[int, np.ndarray]]:
+    """Pixel count and centroid (row, col) of each finger pad in the ``viewpoint`` image,
+    from ``renderer``'s segmentation pass."""
+    renderer.update_scene(env.data, camera=scene.CAMERA_NAME)
+    geom_ids = renderer.render()[:, :, 0]
+    found = []
+    for name in scene.PAD_GEOMS:
+        rows, cols = np.nonzero(geom_ids == env.model.geom(name).id)
+        centroid = np.array([rows.mean(), cols.mean()]) if rows.size else np.full(2, np.nan)
+        found.append((int(rows.size), centroid))
+    return found

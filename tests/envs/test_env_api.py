@@ -12,10 +12,9 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import drift_envs
-from drift_envs import scene
 from drift_envs.errors import InvalidActionError, InvalidArgumentError, SimulationUnstableError
 from drift_envs.tasks.pick_place import PickPlaceEnv
-from tests.envs.helpers import hold_action, reduced_action
+from tests.envs.helpers import hold_action, pad_centroids, reduced_action
 
 OBS_TYPES = ("pixels_agent_pos", "pixels", "state")
 ACTION_SPACES = ("reduced_ee", "ee", "joint")
@@ -261,14 +260,9 @@ def test_rendered_viewpoint_centres_the_fingertips():
     for target in ([0.3, 0.0, 0.3], [0.5, -0.1, 0.12], [0.45, 0.1, 0.2]):
         for _ in range(50):
             env.step(reduced_action(env, np.array(target)))
-        renderer.update_scene(env.data, camera=scene.CAMERA_NAME)
-        geom_ids = renderer.render()[:, :, 0]
-        centroids = []
-        for name in scene.PAD_GEOMS:
-            rows, cols = np.nonzero(geom_ids == env.model.geom(name).id)
-            assert rows.size > 20  # the pad is in view
-            centroids.append((rows.mean(), cols.mean()))
-        middle = np.mean(centroids, axis=0)
+        pads = pad_centroids(env, renderer)
+        assert all(count > 20 for count, _ in pads)  # both pads are in view
+        middle = np.mean([centroid for _, centroid in pads], axis=0)
         # Pixel centres run from 0 to 191: the optical axis passes through (95.5, 95.5).
         assert np.linalg.norm(middle - 95.5) < 4.0
     renderer.close()
@@ -277,5 +271,7 @@ def test_rendered_viewpoint_centres_the_fingertips():
 
 def test_registered_ids_and_version():
     assert "DriftMVS-PickPlace-v0" in gym.registry
-    assert drift_envs.ENV_IDS == ("DriftMVS-PickPlace-v0",)
-    assert gym.spec("DriftMVS-PickPlace-v0").max_episode_steps == 500
+    assert drift_envs.ENV_IDS == ("DriftMVS-PickPlace-v0", "DriftMVS-Microwave-v0")
+    for env_id in drift_envs.ENV_IDS:
+        assert env_id in gym.registry
+        assert gym.spec(env_id).max_episode_steps == 500

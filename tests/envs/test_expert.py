@@ -9,32 +9,12 @@ import pytest
 import drift_envs
 from drift_envs.errors import InvalidArgumentError
 from drift_envs.tasks.pick_place import PickPlaceEnv
-
-
-def _finish(env: gym.Env, expert, limit: int = 500) -> bool:
-    """Let the expert act until success or ``limit`` steps; return the success."""
-    for _ in range(limit):
-        _, _, terminated, truncated, info = env.step(expert.act())
-        if terminated or truncated:
-            return bool(info["is_success"])
-    return False
-
-
-def _success_rate(action_space: str, seeds: range) -> float:
-    env = gym.make("DriftMVS-PickPlace-v0", obs_type="state", action_space=action_space)
-    expert = drift_envs.make_expert(env)
-    successes = []
-    for seed in seeds:
-        env.reset(seed=seed)
-        expert.reset()
-        successes.append(_finish(env, expert))
-    env.close()
-    return float(np.mean(successes))
+from tests.envs.helpers import expert_success_rate, finish
 
 
 @pytest.mark.slow
 def test_expert_succeeds_on_at_least_95_percent_of_seeds_0_to_99():
-    rate = _success_rate("reduced_ee", range(100))
+    rate = expert_success_rate("DriftMVS-PickPlace-v0", "reduced_ee", range(100))
     print(f"expert success on seeds 0-99: {rate:.2f}")
     assert rate >= 0.95
 
@@ -42,7 +22,7 @@ def test_expert_succeeds_on_at_least_95_percent_of_seeds_0_to_99():
 @pytest.mark.slow
 @pytest.mark.parametrize("action_space", ["ee", "joint"])
 def test_expert_acts_in_the_other_action_spaces(action_space):
-    assert _success_rate(action_space, range(100, 110)) >= 0.9
+    assert expert_success_rate("DriftMVS-PickPlace-v0", action_space, range(100, 110)) >= 0.9
 
 
 def test_make_expert_rejects_other_envs():
@@ -73,7 +53,7 @@ def test_takes_over_after_a_learner_wandered_off():
         for _ in range(40):
             env.step(action.astype(np.float32))
         expert.reset()
-        results.append(_finish(env, expert, 460))
+        results.append(finish(env, expert, 460))
     assert all(results)
 
 
@@ -95,12 +75,12 @@ def test_takes_over_with_the_cube_already_grasped():
     """A fresh expert (no memory) given a state where the cube is held mid-air."""
     env, _ = _expert_lifts_the_cube(seed=4)
     fresh = drift_envs.make_expert(env)
-    assert _finish(env, fresh, 300)
+    assert finish(env, fresh, 300)
 
 
 def test_recovers_when_the_cube_is_dropped_elsewhere():
     env, expert = _expert_lifts_the_cube(seed=5)
     # Knock the cube out of the hand: put it somewhere else on the floor, turned.
     env.task.place_cube(env.data, np.array([0.55, -0.15, 0.025]), yaw=0.6)
-    assert _finish(env, expert, 500)
+    assert finish(env, expert, 500)
     assert np.linalg.norm(env.task.cube_pos(env.data) - env.task.target_pos) < 0.05
