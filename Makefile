@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV ?= .venv
 # A CPU build of PyTorch by default; pick another build with e.g. `make TORCH_SPEC=torch test`.
 TORCH_SPEC ?= torch==2.13.0
-EXTRAS ?= policy,placo,dev
+EXTRAS ?= data,policy,placo,dev
 PYTEST_ARGS ?=
 
 BIN := $(VENV)/bin

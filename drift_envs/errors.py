@@ -29,3 +29,7 @@ class SimulationUnstableError(DriftEnvError, RuntimeError):
 
 class AssetNotFoundError(DriftEnvError, FileNotFoundError):
     """The MJCF asset folder could not be found next to the package or in the repository."""
+
+
+class DatasetError(DriftEnvError, RuntimeError):
+    """A demonstration dataset is missing, locked by another writer, or not one of ours."""

@@ -241,6 +241,24 @@ class MVSEnv(gym.Env[dict, np.ndarray]):
             )
         return self._viewpoint.render(self.data)
 
+    def state_observation(self) -> dict[str, np.ndarray]:
+        """``agent_pos`` and ``environment_state`` of the current state (whatever ``obs_type``
+        is): what a recorder stores next to the pixels."""
+        return {
+            "agent_pos": self.agent_pos_layout.to_normalised(self.agent_pos_physical()).astype(
+                np.float32
+            ),
+            "environment_state": self.task.environment_state(self.model, self.data).astype(
+                np.float32
+            ),
+        }
+
+    def __getstate__(self) -> dict[str, Any]:
+        # Renderers hold OpenGL contexts, which do not pickle; a copy makes its own on first use.
+        state = self.__dict__.copy()
+        state["_viewpoint"] = state["_overview"] = None
+        return state
+
     def close(self) -> None:
         for view in (self._viewpoint, self._overview):
             if view is not None:
@@ -330,12 +348,8 @@ class MVSEnv(gym.Env[dict, np.ndarray]):
         obs: dict[str, Any] = {}
         if self.obs_type != "state":
             obs["pixels"] = {scene.CAMERA_NAME: self.render_viewpoint()}
-        if self.obs_type != "pixels":
-            obs["agent_pos"] = self.agent_pos_layout.to_normalised(
-                self.agent_pos_physical()
-            ).astype(np.float32)
-        if self.obs_type == "state":
-            obs["environment_state"] = self.task.environment_state(self.model, self.data).astype(
-                np.float32
-            )
+        if self.obs_type == "pixels_agent_pos":
+            obs["agent_pos"] = self.state_observation()["agent_pos"]
+        elif self.obs_type == "state":
+            obs.update(self.state_observation())
         return obs

@@ -14,10 +14,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import gymnasium as gym
-import imageio.v2 as imageio
 import numpy as np
 
 import drift_envs
+from drift_envs.video import EpisodeVideo
 
 
 @dataclass
@@ -41,16 +41,6 @@ def parse_args(argv: list[str] | None = None) -> Args:
     return Args(ns.seed, ns.episodes, ns.out, ns.pretty, ns.frame_every)
 
 
-def side_by_side(overview: np.ndarray, viewpoint: np.ndarray) -> np.ndarray:
-    """The overview frame with the viewpoint image scaled to its height on the right."""
-    scale = max(1, overview.shape[0] // viewpoint.shape[0])
-    big = viewpoint.repeat(scale, axis=0).repeat(scale, axis=1)
-    canvas = np.zeros((overview.shape[0], overview.shape[1] + big.shape[1], 3), np.uint8)
-    canvas[:, : overview.shape[1]] = overview
-    canvas[: big.shape[0], overview.shape[1] :] = big
-    return canvas
-
-
 def main(args: Args) -> list[bool]:
     env = gym.make(
         "DriftMVS-PickPlace-v0",
@@ -63,20 +53,19 @@ def main(args: Args) -> list[bool]:
     )
     expert = drift_envs.make_expert(env)
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     successes = []
-    with imageio.get_writer(out, fps=50 // args.frame_every, macro_block_size=8) as video:
+    with EpisodeVideo(out, fps=50 / args.frame_every) as video:
         for episode in range(args.episodes):
-            obs, _ = env.reset(seed=args.seed + episode)
+            env.reset(seed=args.seed + episode)
             expert.reset()
             step, done, info = 0, False, {"is_success": False}
             while not done:
                 if step % args.frame_every == 0:
-                    video.append_data(side_by_side(env.render(), obs["pixels"]["viewpoint"]))
-                obs, _, terminated, truncated, info = env.step(expert.act())
+                    video.capture(env)
+                _, _, terminated, truncated, info = env.step(expert.act())
                 done = terminated or truncated
                 step += 1
-            video.append_data(side_by_side(env.render(), obs["pixels"]["viewpoint"]))
+            video.capture(env)
             successes.append(bool(info["is_success"]))
             seed = args.seed + episode
             print(f"episode {episode} (seed {seed}): success={successes[-1]}, {step} steps")

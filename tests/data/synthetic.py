@@ -1,0 +1,61 @@
+"""Deterministic synthetic episodes for the dataset tests, and a writer that never stops.
+
+``python -m tests.data.synthetic PATH`` appends synthetic episodes to the dataset at PATH
+forever, printing ``committed N`` after each append; the kill test stops it with SIGKILL.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+
+from drift_envs.data import Episode, EpisodeDataset
+
+ENV_ID = "DriftMVS-PickPlace-v0"
+
+
+def synthetic_episode(
+    index: int, image_size: tuple[int, int] = (80, 80), steps: int = 0
+) -> Episode:
+    """Episode ``index``: random but reproducible content of every stored kind."""
+    rng = np.random.default_rng(index)
+    steps = steps or 150 + 17 * (index % 5)
+    return Episode(
+        observations={
+            "agent_pos": rng.normal(size=(steps, 10)).astype(np.float32),
+            "environment_state": rng.normal(size=(steps, 7)).astype(np.float32),
+            "pixels/viewpoint": rng.integers(0, 256, (steps, *image_size, 3), dtype=np.uint8),
+        },
+        actions=rng.uniform(-1, 1, (steps, 10)).astype(np.float32),
+        rewards=rng.normal(size=steps),
+        is_expert_label=rng.random(steps) < 0.7,
+        success=bool(index % 3),
+        attrs={"seed": index, "source": {"kind": "synthetic", "tags": [index, "x"]}},
+    )
+
+
+def assert_episode_equal(got: Episode, want: Episode) -> None:
+    """Exactly equal: values, dtypes, shapes, flags and attributes."""
+    assert got.observations.keys() == want.observations.keys()
+    pairs = [(got.observations[k], want.observations[k]) for k in want.observations]
+    pairs += [(got.actions, want.actions), (got.rewards, want.rewards)]
+    pairs += [(got.is_expert_label, want.is_expert_label)]
+    for a, b in pairs:
+        assert a.dtype == b.dtype and a.shape == b.shape
+        np.testing.assert_array_equal(a, b)
+    assert got.success == want.success
+    for key, value in want.attrs.items():
+        assert got.attrs[key] == value
+
+
+def append_forever(path: str) -> None:
+    dataset = EpisodeDataset.open(path, mode="a")
+    print("ready", len(dataset), flush=True)
+    while True:
+        dataset.append(synthetic_episode(len(dataset)))
+        print("committed", len(dataset), flush=True)
+
+
+if __name__ == "__main__":
+    append_forever(sys.argv[1])
