@@ -23,6 +23,8 @@ __version__ = "0.1.0"
 MAX_EPISODE_STEPS = 500
 
 ENV_IDS = ("DriftMVS-PickPlace-v0", "DriftMVS-Microwave-v0")
+#: Short task names (as the example scripts take them) and their env ids.
+TASKS = {"pick_place": "DriftMVS-PickPlace-v0", "microwave": "DriftMVS-Microwave-v0"}
 
 _gym.register(
     id="DriftMVS-PickPlace-v0",
@@ -38,6 +40,7 @@ _gym.register(
 __all__ = [
     "ENV_IDS",
     "MAX_EPISODE_STEPS",
+    "TASKS",
     "DriftEnvError",
     "InvalidActionError",
     "InvalidArgumentError",

@@ -40,6 +40,14 @@ class ExpertCommand:
         return np.array([self.roll, self.pitch, self.yaw])
 
 
+def step_towards(current: np.ndarray, goal: np.ndarray, max_step: float) -> np.ndarray:
+    """``current`` moved straight towards ``goal`` by at most ``max_step`` (a commanded
+    position advancing at bounded speed)."""
+    step = np.asarray(goal, dtype=float) - current
+    dist = float(np.linalg.norm(step))
+    return current + (step if dist <= max_step else step * (max_step / dist))
+
+
 def make_joint_ik(env: MVSEnv) -> IKBackend:
     """An IK of the expert's own (same backend and settings as the env's), for joint actions."""
     return make_ik_backend(

@@ -7,8 +7,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from drift_envs import scene
-from drift_envs.experts.commands import ExpertCommand, command_to_action, make_joint_ik
-from drift_envs.experts.contacts import PadContacts
+from drift_envs.experts.base import ScriptedExpert
 from drift_envs.rotations import (
     GRIPPER_DOWN,
     relative_euler,
@@ -19,7 +18,7 @@ from drift_envs.rotations import (
 from drift_envs.tasks.microwave import COUNTER_HEIGHT, OVEN_TOP
 
 if TYPE_CHECKING:
-    from drift_envs.tasks.microwave import MicrowaveEnv
+    from drift_envs.tasks.microwave import MicrowaveTask
 
 OPEN = scene.OPENING_RANGE[1]
 CLOSED = 0.0
@@ -41,7 +40,7 @@ SIDE_MARGIN = 0.05  # m: clear of the oven's side walls (the hand is about 0.06 
 CAMERA_POS = np.array([0.75, -0.35, COUNTER_HEIGHT + 0.50])
 
 
-class MicrowaveExpert:
+class MicrowaveExpert(ScriptedExpert):
     """Grasp the handle bar from the front, close, pull the handle along its arc.
 
     Every :meth:`act` reads the door's angle, the handle's grasp frame, the TCP and the
@@ -54,20 +53,11 @@ class MicrowaveExpert:
     closing.
     """
 
-    def __init__(self, env: MicrowaveEnv):
-        self.env = env
-        self.task = env.task
-        self._contacts = PadContacts(env)
-        self._joint_ik = make_joint_ik(env) if env.action_layout.name == "joint" else None
-        self.reset()
+    task: MicrowaveTask
 
     def reset(self) -> None:
-        self._target: np.ndarray | None = None  # commanded TCP position
+        super().reset()
         self._rot: np.ndarray | None = None  # commanded TCP orientation
-        self._camera: np.ndarray | None = None
-        self._closing = 0
-        if self._joint_ik is not None:
-            self._joint_ik.reset(self.env.robot_q())
 
     def holding(self) -> bool:
         """Both finger pads touch the handle bar."""
@@ -86,12 +76,9 @@ class MicrowaveExpert:
     def act(self) -> np.ndarray:
         env = self.env
         tcp, tcp_rot = env.tcp_pose()
-        if self._target is None or np.linalg.norm(self._target - tcp) > 0.05:
-            self._target = tcp.copy()  # take over from wherever the arm is
+        self._take_over(tcp)
         if self._rot is None or rotation_angle(self._rot, tcp_rot) > 0.3:
             self._rot = tcp_rot
-        if self._camera is None:
-            self._camera = env.camera_pose()[0]
 
         if self.holding():
             self._closing = 0
@@ -100,22 +87,9 @@ class MicrowaveExpert:
         else:
             goal, goal_rot, opening, speed = self._reach(tcp, tcp_rot)
 
-        step = goal - self._target
-        dist = np.linalg.norm(step)
-        if dist > speed:
-            step *= speed / dist
-        self._target = self._target + step
         self._rot = rotate_towards(self._rot, goal_rot, TURN_SPEED)
-        cam_step = CAMERA_POS - self._camera
-        cam_dist = np.linalg.norm(cam_step)
-        if cam_dist > SPEED:
-            cam_step *= SPEED / cam_dist
-        self._camera = self._camera + cam_step
-        roll, pitch, yaw = relative_euler(self._rot, GRIPPER_DOWN)
-        command = ExpertCommand(
-            self._target.copy(), yaw, self._camera.copy(), opening, roll=roll, pitch=pitch
-        )
-        return command_to_action(env, command, self._joint_ik)
+        euler = relative_euler(self._rot, GRIPPER_DOWN)
+        return self._command(goal, speed, euler, CAMERA_POS, SPEED, opening)
 
     def _reach(
         self, tcp: np.ndarray, tcp_rot: np.ndarray

@@ -7,12 +7,11 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from drift_envs import scene
-from drift_envs.experts.commands import ExpertCommand, command_to_action, make_joint_ik
-from drift_envs.experts.contacts import PadContacts
+from drift_envs.experts.base import ScriptedExpert
 from drift_envs.tasks.pick_place import CUBE_HALF
 
 if TYPE_CHECKING:
-    from drift_envs.tasks.pick_place import PickPlaceEnv
+    from drift_envs.tasks.pick_place import PickPlaceTask
 
 OPEN = scene.OPENING_RANGE[1]
 CLOSED = 0.0
@@ -42,7 +41,7 @@ def _cube_yaw(quat: np.ndarray) -> float:
     return _wrap_quarter(float(np.arctan2(axis[1], axis[0])))
 
 
-class PickPlaceExpert:
+class PickPlaceExpert(ScriptedExpert):
     """Grasp the cube from above, carry it over the target, lower it and let go.
 
     Each :meth:`act` reads the cube, the TCP and the finger contacts from the simulator and
@@ -52,20 +51,11 @@ class PickPlaceExpert:
     bounded speed) and a short count of how long the fingers have been closing.
     """
 
-    def __init__(self, env: PickPlaceEnv):
-        self.env = env
-        self.task = env.task
-        self._contacts = PadContacts(env)
-        self._joint_ik = make_joint_ik(env) if env.action_layout.name == "joint" else None
-        self.reset()
+    task: PickPlaceTask
 
     def reset(self) -> None:
-        self._target: np.ndarray | None = None  # commanded TCP position
+        super().reset()
         self._yaw: float | None = None
-        self._camera: np.ndarray | None = None
-        self._closing = 0
-        if self._joint_ik is not None:
-            self._joint_ik.reset(self.env.robot_q())
 
     # ------------------------------------------------------------------ simulator reads
 
@@ -81,12 +71,9 @@ class PickPlaceExpert:
         cube_yaw = _cube_yaw(task.cube_quat(env.data))
         tcp, _ = env.tcp_pose()
         tcp_yaw = float(env.agent_pos_physical()[5])
-        if self._target is None or np.linalg.norm(self._target - tcp) > 0.05:
-            self._target = tcp.copy()  # take over from wherever the arm is
+        self._take_over(tcp)
         if self._yaw is None or abs(self._yaw - tcp_yaw) > 0.3:
             self._yaw = tcp_yaw
-        if self._camera is None:
-            self._camera = env.camera_pose()[0]
 
         if self.grasped():
             self._closing = 0
@@ -94,19 +81,9 @@ class PickPlaceExpert:
         else:
             goal, yaw, opening, speed = self._pick(cube, cube_yaw, tcp)
 
-        step = goal - self._target
-        dist = np.linalg.norm(step)
-        if dist > speed:
-            step *= speed / dist
-        self._target = self._target + step
         self._yaw += float(np.clip(_wrap_angle(yaw - self._yaw), -YAW_SPEED, YAW_SPEED))
-        cam_step = CAMERA_POS - self._camera
-        cam_dist = np.linalg.norm(cam_step)
-        if cam_dist > SPEED:
-            cam_step *= SPEED / cam_dist
-        self._camera = self._camera + cam_step
-        command = ExpertCommand(self._target.copy(), self._yaw, self._camera.copy(), opening)
-        return command_to_action(env, command, self._joint_ik)
+        euler = np.array([0.0, 0.0, self._yaw])
+        return self._command(goal, speed, euler, CAMERA_POS, SPEED, opening)
 
     def _carry(self, cube: np.ndarray, tcp: np.ndarray) -> tuple[np.ndarray, float, float, float]:
         """Holding the cube: lift, move over the target, lower, release."""

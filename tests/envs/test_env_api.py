@@ -25,9 +25,10 @@ ACTION_SPACES = ("reduced_ee", "ee", "joint")
 @pytest.mark.filterwarnings("ignore:.*Box observation space (minimum|maximum) value")
 @pytest.mark.parametrize("obs_type", OBS_TYPES)
 @pytest.mark.parametrize("action_space", ACTION_SPACES)
-def test_check_env_passes(obs_type, action_space):
+@pytest.mark.parametrize("env_id", drift_envs.ENV_IDS)
+def test_check_env_passes(env_id, obs_type, action_space):
     env = gym.make(
-        "DriftMVS-PickPlace-v0",
+        env_id,
         obs_type=obs_type,
         action_space=action_space,
         render_mode="rgb_array",

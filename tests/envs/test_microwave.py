@@ -6,7 +6,6 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 import pytest
-from gymnasium.utils.env_checker import check_env
 
 import drift_envs
 from drift_envs import scene
@@ -27,26 +26,6 @@ def env():
     e = MicrowaveEnv(obs_type="state")
     yield e
     e.close()
-
-
-@pytest.mark.filterwarnings("ignore:.*Box observation space (minimum|maximum) value")
-@pytest.mark.parametrize("obs_type", ["pixels_agent_pos", "pixels", "state"])
-@pytest.mark.parametrize("action_space", ["reduced_ee", "ee", "joint"])
-def test_check_env_passes(obs_type, action_space):
-    env = gym.make(
-        ENV_ID,
-        obs_type=obs_type,
-        action_space=action_space,
-        render_mode="rgb_array",
-        render_width=64,
-        render_height=48,
-    )
-    check_env(env.unwrapped, skip_render_check=False)
-    obs, _ = env.reset(seed=0)
-    assert env.observation_space.contains(obs)
-    if obs_type == "state":
-        assert obs["environment_state"].shape == (7,)
-    env.close()
 
 
 def test_rails_stand_on_the_counter_and_bounds_rise_with_them(env):

@@ -19,6 +19,8 @@ from drift_envs.assets import asset_dir
 env = gym.make("drift_envs:DriftMVS-PickPlace-v0", obs_type="state")
 obs, _ = env.reset(seed=0)
 obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+microwave = gym.make("drift_envs:DriftMVS-Microwave-v0", obs_type="state")
+print("MICROWAVE", microwave.reset(seed=0)[0]["environment_state"].shape)
 print("ASSETS", asset_dir())
 print("SHAPE", obs["agent_pos"].shape)
 import sys
@@ -56,4 +58,5 @@ def test_wheel_installs_and_runs_from_another_directory(tmp_path):
     assets = Path(lines["ASSETS"])
     assert "site-packages" in assets.parts and assets.parts[-2:] == ("_assets", "xarm7_dual")
     assert lines["SHAPE"] == "(10,)"
+    assert lines["MICROWAVE"] == "(7,)"
     assert lines["TORCH"] == "False"

@@ -1,0 +1,54 @@
+"""examples/collect_demos.py: expert demonstrations into a dataset, failed ones handled as told."""
+
+from __future__ import annotations
+
+import imageio.v2 as imageio
+import numpy as np
+
+from drift_envs.data import EpisodeDataset
+from tests.envs.helpers import load_example
+
+
+def test_collects_successful_demonstrations_with_a_video(tmp_path, capsys):
+    collect = load_example("collect_demos")
+    out = tmp_path / "demos.zarr"
+    argv = ["--task", "pick_place", "--episodes", "3", "--out", str(out), "--video", "1"]
+    summary = collect.main(collect.parse_args([*argv, "--width", "32", "--height", "32"]))
+    assert summary["attempts"] == 3 and summary["success_rate"] == 1.0
+    assert "success rate 1.00 (3/3 attempts)" in capsys.readouterr().out
+    dataset = EpisodeDataset.open(out)
+    assert len(dataset) == 3 and dataset.successes.all()
+    assert dataset.env_id == "DriftMVS-PickPlace-v0"
+    assert dataset.env_kwargs == {"obs_type": "pixels_agent_pos", "width": 32, "height": 32}
+    assert dataset.metadata["failed_episodes"] == "discarded"
+    assert dataset.metadata["collection"]["attempts"] == 3
+    np.testing.assert_array_equal(dataset.expert_label_counts, dataset.lengths)
+    assert [e.attrs["seed"] for e in dataset] == [0, 1, 2]
+    assert dataset[0].observation("pixels/viewpoint").shape == (dataset.lengths[0], 32, 32, 3)
+    assert dataset[0].observation("environment_state").shape == (dataset.lengths[0], 10)
+    videos = sorted(tmp_path.glob("*.mp4"))
+    assert [v.name for v in videos] == ["demos_000.mp4"]
+    frames = [frame for frame in imageio.get_reader(videos[0])]
+    assert len(frames) == (dataset.lengths[0] + 1) // 2 + 1  # every second step, and the end
+    assert frames[0].shape == (360, 480 + 11 * 32, 3)  # 480x360 overview, viewpoint 11x
+
+
+def test_failed_episodes_are_kept_when_told_and_labels_are_the_experts(tmp_path):
+    collect = load_example("collect_demos")
+    out = tmp_path / "noisy.zarr"
+    args = collect.Args(
+        task="microwave", episodes=1, out=str(out), obs_type="state", action_noise=0.3,
+        keep_failed=True, progress=False,
+    )  # fmt: skip
+    summary = collect.main(args)
+    assert summary == {**summary, "attempts": 1, "successes": 0, "stored": 1}
+    dataset = EpisodeDataset.open(out)
+    assert dataset.metadata["failed_episodes"] == "kept"
+    assert not dataset.successes[0] and dataset[0].attrs["truncated"]
+    actions = dataset.read(0, "actions")
+    assert len(actions) == 500
+    # The stored labels are the expert's smooth commands, not the executed noisy actions
+    # (whose steps would differ by 0.3 * sqrt(2) = 0.42 on average).
+    steps = np.abs(np.diff(actions[:, :3], axis=0))
+    print(f"label steps: median {np.median(steps):.4f}, max {steps.max():.4f}")
+    assert np.median(steps) < 0.02
