@@ -106,6 +106,8 @@ class Vector:
 def main(args: Args) -> dict[str, dict[str, float]]:
     tasks = sorted(drift_envs.TASKS) if args.task == "all" else [args.task]
     print(f"{os.cpu_count()} CPU cores; {args.rounds} interleaved rounds of {args.steps} steps")
+    # Other work on the machine takes cores from the workers: say how busy it was.
+    print("load average (1, 5, 15 min) at start: {:.2f} {:.2f} {:.2f}".format(*os.getloadavg()))
     results: dict[str, dict[str, float]] = {}
     for task in tasks:
         env_id = drift_envs.TASKS[task]
@@ -132,6 +134,7 @@ def main(args: Args) -> dict[str, dict[str, float]]:
             for variant in variants.values():
                 variant.close()
     print("\n(medians over rounds; ratio: median of the per-round ratios)")
+    print("load average (1, 5, 15 min) at end: {:.2f} {:.2f} {:.2f}".format(*os.getloadavg()))
     return results
 
 
