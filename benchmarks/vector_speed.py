@@ -9,8 +9,10 @@ recorded expert episode's actions in one env in this process, and in
 per second (all envs together; an episode's end resets it, untimed for the single env,
 inside ``step`` for the vector env as Gymnasium does). Rounds interleave the variants (the
 machines are shared and noisy); it prints medians over rounds and the median of the
-per-round ratios to the single env. Math libraries run one thread per process, so the workers
-are what uses the cores.
+per-round ratios to the single env, and how many CPU cores each variant kept busy (its
+processes' CPU time over the wall time): on a shared machine, fewer busy cores than workers
+means other work had them, and the ratio says little. Math libraries run one thread per
+process, so the workers are what uses the cores.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ import argparse  # noqa: E402
 import statistics  # noqa: E402
 import time  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
@@ -57,6 +60,13 @@ def expert_actions(env_id: str, seed: int = 0) -> np.ndarray:
     return np.array(actions)
 
 
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of process ``pid`` so far (Linux /proc)."""
+    stat = Path(f"/proc/{pid}/stat").read_text()
+    fields = stat.rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 class Single:
     """One env in this process."""
 
@@ -66,8 +76,10 @@ class Single:
         self.env, self.actions, self.t = gym.make(env_id, **kwargs), actions, 0
         self.env.reset(seed=0)
 
-    def steps_per_second(self, n: int) -> float:
+    def run(self, n: int) -> tuple[float, float]:
+        """Env steps per second and the CPU cores the run kept busy."""
         total = 0.0
+        wall, cpu = time.perf_counter(), time.process_time()
         for _ in range(n):
             if self.t == len(self.actions):
                 self.env.reset(seed=0)
@@ -76,7 +88,7 @@ class Single:
             self.env.step(self.actions[self.t])
             total += time.perf_counter() - start
             self.t += 1
-        return n / total
+        return n / total, (time.process_time() - cpu) / (time.perf_counter() - wall)
 
     def close(self) -> None:
         self.env.close()
@@ -92,12 +104,18 @@ class Vector:
         self.offsets = np.arange(num_envs) * (len(actions) // num_envs)
         self.t = 0
 
-    def steps_per_second(self, n: int) -> float:
+    def run(self, n: int) -> tuple[float, float]:
+        """Env steps per second (all envs) and the CPU cores the run kept busy (workers and
+        this process): fewer than the workers means other work on the machine had them."""
+        pids = [process.pid for process in self.env.processes]
+        cpu = time.process_time() + sum(cpu_seconds(pid) for pid in pids)
         start = time.perf_counter()
         for _ in range(n):
             self.env.step(self.actions[(self.t + self.offsets) % len(self.actions)])
             self.t += 1
-        return n * self.num_envs / (time.perf_counter() - start)
+        wall = time.perf_counter() - start
+        cpu = time.process_time() + sum(cpu_seconds(pid) for pid in pids) - cpu
+        return n * self.num_envs / wall, cpu / wall
 
     def close(self) -> None:
         self.env.close()
@@ -117,20 +135,27 @@ def main(args: Args) -> dict[str, dict[str, float]]:
             for n in args.workers:
                 variants[f"async x{n}"] = Vector(env_id, kwargs, actions, n)
             for variant in variants.values():  # warm-up: first renders, worker start
-                variant.steps_per_second(10)
+                variant.run(10)
             rates: dict[str, list[float]] = {name: [] for name in variants}
+            cores: dict[str, list[float]] = {name: [] for name in variants}
             for _ in range(args.rounds):
                 for name, variant in variants.items():
-                    rates[name].append(variant.steps_per_second(args.steps))
+                    rate, busy = variant.run(args.steps)
+                    rates[name].append(rate)
+                    cores[name].append(busy)
             print(f"\n{task}, {obs_name}")
-            print(f"  {'variant':<12}{'env steps/s':>13}{'vs single':>11}")
+            print(f"  {'variant':<12}{'env steps/s':>13}{'vs single':>11}{'cores busy':>12}")
             for name, rate in rates.items():
                 ratio = statistics.median(
                     r / s for r, s in zip(rate, rates["single env"], strict=True)
                 )
-                median = statistics.median(rate)
-                print(f"  {name:<12}{median:13.0f}{ratio:10.2f}x")
-                results[f"{task}/{obs_name}/{name}"] = {"steps_per_s": median, "ratio": ratio}
+                median, busy = statistics.median(rate), statistics.median(cores[name])
+                print(f"  {name:<12}{median:13.0f}{ratio:10.2f}x{busy:12.2f}")
+                results[f"{task}/{obs_name}/{name}"] = {
+                    "steps_per_s": median,
+                    "ratio": ratio,
+                    "cores": busy,
+                }
             for variant in variants.values():
                 variant.close()
     print("\n(medians over rounds; ratio: median of the per-round ratios)")
