@@ -2,7 +2,7 @@
 
     python examples/collect_demos.py --task pick_place --episodes 100 --out demos.zarr
     python examples/collect_demos.py --task microwave --episodes 50 --out mw.zarr --video 3
-    python examples/collect_demos.py --episodes 100 --action-noise 0.05 --obs-type state
+    python examples/collect_demos.py --episodes 100 --action-noise 0.005 --obs-type state
 
 Episode k starts from ``reset(seed=seed + k)`` and the expert (``drift_envs.make_expert``)
 acts until the episode ends. With ``--action-noise s`` the executed action is the expert's
@@ -12,9 +12,9 @@ label: the demonstrations then visit states off the expert's own path and show i
 correcting. Every stored step has ``is_expert_label = True``. The experts tolerate little
 noise: they line up within millimetres and a few degrees before they grasp, one action unit
 of the gripper's Euler angles is pi rad, and the env's velocity feed-forward turns a jump
-between two successive targets into a larger servo step. Measured on 12 seeds: s = 0.005
-keeps both experts at 1.00, at s = 0.01 pick and place drops to 0.00 (0.58 with noise on the
-positions only); see README.md for the 100-episode numbers.
+between two successive targets into a larger servo step. Measured over 100 stored episodes:
+s = 0.005 gives success rates of 0.96 (pick and place) and 0.74 (microwave); at s = 0.01 pick
+and place fails every time (README.md has the table).
 
 Failed episodes: by default they are discarded and collection goes on with the next seed
 until ``--episodes`` successful ones are stored (at most ``--max-attempts`` tries); with
