@@ -245,13 +245,14 @@ class MVSEnv(gym.Env[dict, np.ndarray]):
         """``agent_pos`` and ``environment_state`` of the current state (whatever ``obs_type``
         is): what a recorder stores next to the pixels."""
         return {
-            "agent_pos": self.agent_pos_layout.to_normalised(self.agent_pos_physical()).astype(
-                np.float32
-            ),
+            "agent_pos": self._agent_pos(),
             "environment_state": self.task.environment_state(self.model, self.data).astype(
                 np.float32
             ),
         }
+
+    def _agent_pos(self) -> np.ndarray:
+        return self.agent_pos_layout.to_normalised(self.agent_pos_physical()).astype(np.float32)
 
     def __getstate__(self) -> dict[str, Any]:
         # Renderers hold OpenGL contexts, which do not pickle; a copy makes its own on first use.
@@ -349,7 +350,7 @@ class MVSEnv(gym.Env[dict, np.ndarray]):
         if self.obs_type != "state":
             obs["pixels"] = {scene.CAMERA_NAME: self.render_viewpoint()}
         if self.obs_type == "pixels_agent_pos":
-            obs["agent_pos"] = self.state_observation()["agent_pos"]
+            obs["agent_pos"] = self._agent_pos()
         elif self.obs_type == "state":
             obs.update(self.state_observation())
         return obs
