@@ -22,17 +22,25 @@ __version__ = "0.1.0"
 
 MAX_EPISODE_STEPS = 500
 
-ENV_IDS = ("DriftMVS-PickPlace-v0",)
+ENV_IDS = ("DriftMVS-PickPlace-v0", "DriftMVS-Microwave-v0")
+#: Short task names (as the example scripts take them) and their env ids.
+TASKS = {"pick_place": "DriftMVS-PickPlace-v0", "microwave": "DriftMVS-Microwave-v0"}
 
 _gym.register(
     id="DriftMVS-PickPlace-v0",
     entry_point="drift_envs.tasks.pick_place:PickPlaceEnv",
     max_episode_steps=MAX_EPISODE_STEPS,
 )
+_gym.register(
+    id="DriftMVS-Microwave-v0",
+    entry_point="drift_envs.tasks.microwave:MicrowaveEnv",
+    max_episode_steps=MAX_EPISODE_STEPS,
+)
 
 __all__ = [
     "ENV_IDS",
     "MAX_EPISODE_STEPS",
+    "TASKS",
     "DriftEnvError",
     "InvalidActionError",
     "InvalidArgumentError",

@@ -23,15 +23,29 @@ if TYPE_CHECKING:
 
 @dataclass
 class ExpertCommand:
-    """A top-down gripper pose turned by ``yaw``, a camera position and an opening."""
+    """A gripper pose, a camera position and an opening.
+
+    The orientation is given by the action spaces' Euler angles relative to the top-down
+    grasp: a top-down grasp turned by ``yaw`` leaves ``roll`` and ``pitch`` at zero.
+    """
 
     tcp_pos: np.ndarray
     yaw: float
     camera_pos: np.ndarray
     opening: float
+    roll: float = 0.0
+    pitch: float = 0.0
 
     def euler(self) -> np.ndarray:
-        return np.array([0.0, 0.0, self.yaw])
+        return np.array([self.roll, self.pitch, self.yaw])
+
+
+def step_towards(current: np.ndarray, goal: np.ndarray, max_step: float) -> np.ndarray:
+    """``current`` moved straight towards ``goal`` by at most ``max_step`` (a commanded
+    position advancing at bounded speed)."""
+    step = np.asarray(goal, dtype=float) - current
+    dist = float(np.linalg.norm(step))
+    return current + (step if dist <= max_step else step * (max_step / dist))
 
 
 def make_joint_ik(env: MVSEnv) -> IKBackend:

@@ -1,10 +1,21 @@
-"""Helpers for the environment tests (envs per IK backend, actions from physical targets)."""
+"""Helpers for the environment tests (envs per IK backend, actions from physical targets,
+expert rollouts)."""
 
 from __future__ import annotations
 
+import importlib.util
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import gymnasium as gym
+import mujoco
 import numpy as np
 import pytest
 
+import drift_envs
+from drift_envs import scene
+from drift_envs.mvs_env import MVSEnv
 from drift_envs.tasks.pick_place import PickPlaceEnv
 
 IK_BACKENDS = ("mink", "placo")
@@ -15,6 +26,19 @@ def make_env(ik_backend: str = "mink", **kwargs) -> PickPlaceEnv:
     if ik_backend == "placo":
         pytest.importorskip("placo")
     return PickPlaceEnv(obs_type="state", ik_backend=ik_backend, **kwargs)
+
+
+EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
+
+
+def load_example(name: str) -> ModuleType:
+    """The script ``examples/<name>.py`` as a module (its ``main`` and ``parse_args``)."""
+    spec = importlib.util.spec_from_file_location(name, EXAMPLES / f"{name}.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
 
 
 def hold_action(env: PickPlaceEnv) -> np.ndarray:
@@ -41,3 +65,42 @@ def reachable_targets(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray,
     euler = rng.uniform([-0.3, -0.3, -1.0], [0.3, 0.3, 1.0])
     camera = rng.uniform([0.65, -0.4, 0.35], [0.85, 0.1, 0.6])
     return tcp, euler, camera
+
+
+def finish(env: gym.Env, expert, limit: int = 500) -> bool:
+    """Let the expert act until the episode ends or ``limit`` steps; return the success."""
+    for _ in range(limit):
+        _, _, terminated, truncated, info = env.step(expert.act())
+        if terminated or truncated:
+            return bool(info["is_success"])
+    return False
+
+
+def expert_success_rate(
+    env_id: str, action_space: str, seeds: range, ik_backend: str = "mink"
+) -> float:
+    """The scripted expert's success rate from reset over ``seeds`` (state observations)."""
+    if ik_backend == "placo":
+        pytest.importorskip("placo")
+    env = gym.make(env_id, obs_type="state", action_space=action_space, ik_backend=ik_backend)
+    expert = drift_envs.make_expert(env)
+    successes = []
+    for seed in seeds:
+        env.reset(seed=seed)
+        expert.reset()
+        successes.append(finish(env, expert))
+    env.close()
+    return float(np.mean(successes))
+
+
+def pad_centroids(env: MVSEnv, renderer: mujoco.Renderer) -> list[tuple[int, np.ndarray]]:
+    """Pixel count and centroid (row, col) of each finger pad in the ``viewpoint`` image,
+    from ``renderer``'s segmentation pass."""
+    renderer.update_scene(env.data, camera=scene.CAMERA_NAME)
+    geom_ids = renderer.render()[:, :, 0]
+    found = []
+    for name in scene.PAD_GEOMS:
+        rows, cols = np.nonzero(geom_ids == env.model.geom(name).id)
+        centroid = np.array([rows.mean(), cols.mean()]) if rows.size else np.full(2, np.nan)
+        found.append((int(rows.size), centroid))
+    return found
