@@ -331,8 +331,27 @@ class EpisodeDataset:
     # ---------------------------------------------------------------------- writing
 
     def append(self, episode: Episode) -> int:
-        """Write ``episode`` and commit it atomically; return its index."""
+        """Write ``episode`` and commit it atomically; return its index.
+
+        ``episode`` is an :class:`Episode` or any object with the same fields
+        (``observations``, ``actions``, ``rewards``, ``is_expert_label``, ``success``,
+        ``attrs``), such as drift_policy's ``RolloutEpisode``.
+        """
         self._require_writable()
+        if not isinstance(episode, Episode):
+            try:
+                episode = Episode(
+                    observations=dict(episode.observations),
+                    actions=episode.actions,
+                    rewards=episode.rewards,
+                    is_expert_label=episode.is_expert_label,
+                    success=episode.success,
+                    attrs=dict(episode.attrs),
+                )
+            except AttributeError as exc:
+                raise InvalidArgumentError(
+                    f"append needs an Episode or an object with its fields: {exc}"
+                ) from exc
         episode = episode.validated()
         arrays = episode.arrays()
         schema = {

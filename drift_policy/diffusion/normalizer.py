@@ -1,8 +1,11 @@
 """Per-dimension normalisation of actions and low-dimensional observations to [-1, 1].
 
 Statistics are buffers, so they travel with the policy's state dict. Dimensions that are
-constant in the data are centred and left unscaled (their range would be zero). Images are not
-fitted: uint8 images are divided by 255, then every image is mapped from [0, 1] to [-1, 1].
+constant in the data are centred and left unscaled by ``normalize`` (their range would be
+zero), and ``unnormalize`` returns the constant for them: a dimension the data never varies
+(the MVS gripper's roll and pitch targets, say) is not given the model's error at the unit
+scale. Images are not fitted: uint8 images are divided by 255, then every image is mapped from
+[0, 1] to [-1, 1].
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ class RangeNormalizer(nn.Module):
         for key, dim in dims.items():
             self.register_buffer(f"{key}_offset", torch.zeros(dim))
             self.register_buffer(f"{key}_scale", torch.ones(dim))
+            self.register_buffer(f"{key}_constant", torch.zeros(dim, dtype=torch.bool))
         self.register_buffer("fitted", torch.tensor(False))
 
     def fit(self, data: Mapping[str, Tensor]) -> None:
@@ -47,6 +51,7 @@ class RangeNormalizer(nn.Module):
             scale = torch.where(half > self.eps, half, torch.ones_like(half))
             offset.copy_((high + low) / 2)
             getattr(self, f"{key}_scale").copy_(scale)
+            getattr(self, f"{key}_constant").copy_(half <= self.eps)
         self.fitted.fill_(True)
 
     def _require(self, key: str) -> tuple[Tensor, Tensor]:
@@ -63,8 +68,12 @@ class RangeNormalizer(nn.Module):
         return (x - offset.to(x.dtype)) / scale.to(x.dtype)
 
     def unnormalize(self, key: str, x: Tensor) -> Tensor:
+        """The inverse of :meth:`normalize`; dimensions constant in the data give the constant."""
         offset, scale = self._require(key)
-        return x * scale.to(x.dtype) + offset.to(x.dtype)
+        offset = offset.to(x.dtype)
+        y = x * scale.to(x.dtype) + offset
+        constant = getattr(self, f"{key}_constant")
+        return torch.where(constant, offset, y) if bool(constant.any()) else y
 
 
 def normalize_image(x: Tensor) -> Tensor:

@@ -6,6 +6,12 @@ noise, DDPM training and DDIM sampling (diffusers' schedulers), normalised actio
     loss = policy.compute_loss({"obs": {"state": s}, "action": a})  # s (B, 2, 10), a (B, 16, 10)
     actions = policy.predict_action({"state": history})            # (B, 8, 10) to execute
 
+With ``action_reference="agent_pos"`` (a state key laid out like the action) the policy
+predicts each chunk relative to that observation's current frame, in the dimensions
+``relative_action_dims`` (default all): the network learns the motion, the last frame is added
+back to the sampled chunk. Fit the normaliser from windows then, so that it sees the relative
+targets: ``policy.fit_normalizer({"obs": {...}, "action": (N, pred_horizon, A)})``.
+
 The U-Net is ``policy.noise_net``; rank modulation is applied to it
 (``drift_policy.modulate(policy.noise_net)``). Use :class:`drift_policy.diffusion.EMA` for the
 averaged weights used at evaluation.
@@ -45,6 +51,8 @@ class PolicyConfig:
     state_feature_dim: int | None = None
     image_feature_dim: int = 64
     image_widths: Sequence[int] = (32, 64, 128)
+    action_reference: str | None = None
+    relative_action_dims: Sequence[int] | None = None
 
     def __post_init__(self) -> None:
         for name in (
@@ -64,6 +72,22 @@ class PolicyConfig:
                 f"{self.obs_horizon - 1 + self.action_horizon} exceeds pred_horizon "
                 f"{self.pred_horizon}"
             )
+        if self.action_reference is not None:
+            shape = tuple(self.obs_shapes.get(self.action_reference, ()))
+            if shape != (self.action_dim,):
+                raise ValueError(
+                    f"PolicyConfig: action_reference {self.action_reference!r} must be a state "
+                    f"observation of shape ({self.action_dim},), got {shape or 'no such key'}"
+                )
+        if self.relative_action_dims is not None:
+            dims = tuple(self.relative_action_dims)
+            if self.action_reference is None or not all(
+                isinstance(d, int) and 0 <= d < self.action_dim for d in dims
+            ):
+                raise ValueError(
+                    f"PolicyConfig: relative_action_dims {dims!r} needs an action_reference and "
+                    f"indices in [0, {self.action_dim})"
+                )
         if self.num_inference_steps > self.num_train_timesteps:
             raise ValueError(
                 f"PolicyConfig: num_inference_steps {self.num_inference_steps} exceeds "
@@ -109,14 +133,63 @@ class DiffusionPolicy(nn.Module):
         self.image_keys = tuple(k for k, s in shapes.items() if len(s) == 3)
         dims = {"action": config.action_dim} | {k: shapes[k][0] for k in self.state_keys}
         self.normalizer = RangeNormalizer(dims)
+        mask = torch.zeros(config.action_dim)
+        if config.action_reference is not None:
+            chosen = config.relative_action_dims
+            mask[list(range(config.action_dim)) if chosen is None else list(chosen)] = 1.0
+        self.register_buffer("relative_mask", mask, persistent=False)
         self.train_scheduler = DDPMScheduler(**_scheduler_config(config.num_train_timesteps))
         self.sample_scheduler = DDIMScheduler(
             **_scheduler_config(config.num_train_timesteps), set_alpha_to_one=True
         )
 
-    def fit_normalizer(self, data: Mapping[str, Tensor]) -> None:
-        """Fit action and state ranges from dataset samples: ``{"action": (N, A), key: (N, D)}``."""
-        self.normalizer.fit(data)
+    @property
+    def obs_horizon(self) -> int:
+        return self.config.obs_horizon
+
+    @property
+    def pred_horizon(self) -> int:
+        return self.config.pred_horizon
+
+    @property
+    def action_horizon(self) -> int:
+        return self.config.action_horizon
+
+    def _reference(self, obs: Mapping[str, Tensor]) -> Tensor | None:
+        """The current frame of the action reference, masked to the relative dims (B, 1, A)."""
+        key = self.config.action_reference
+        if key is None:
+            return None
+        current = obs[key][:, -1:].float()
+        return current * self.relative_mask.to(current.device)
+
+    def fit_normalizer(self, data: Mapping[str, object]) -> None:
+        """Fit action and state ranges from dataset samples.
+
+        Either flat samples ``{"action": (N, A), key: (N, D)}``, or a batch of training
+        windows ``{"obs": {key: (N, obs_horizon, D)}, "action": (N, pred_horizon, A)}``; the
+        latter is needed with ``action_reference`` (the ranges are those of the relative
+        targets).
+        """
+        if "obs" not in data:
+            if self.config.action_reference is not None:
+                raise PolicyInputError(
+                    "fit_normalizer: with action_reference, pass training windows "
+                    "{'obs': {...}, 'action': (N, pred_horizon, A)}"
+                )
+            self.normalizer.fit(data)  # type: ignore[arg-type]
+            return
+        obs = data["obs"]
+        action = torch.as_tensor(data["action"], dtype=torch.float32)
+        if not isinstance(obs, Mapping) or action.dim() != 3:
+            raise PolicyInputError(
+                "fit_normalizer: windows need 'obs' as a dict and 'action' as (N, T, A)"
+            )
+        states = {k: torch.as_tensor(obs[k], dtype=torch.float32) for k in self.state_keys}
+        reference = self._reference(states) if self.config.action_reference else None
+        if reference is not None:
+            action = action - reference
+        self.normalizer.fit({"action": action, **states})
 
     def _encode(self, obs: Mapping[str, Tensor]) -> Tensor:
         if not isinstance(obs, Mapping):
@@ -162,7 +235,11 @@ class DiffusionPolicy(nn.Module):
                 f"compute_loss: {action.shape[0]} actions but {cond.shape[0]} observations"
             )
         device = cond.device
-        target = self.normalizer.normalize("action", action.to(device).float())
+        target = action.to(device).float()
+        reference = self._reference(obs)  # type: ignore[arg-type]
+        if reference is not None:
+            target = target - reference.to(device)
+        target = self.normalizer.normalize("action", target)
         noise = torch.randn(target.shape, generator=generator, device=device)
         steps = torch.randint(
             0, cfg.num_train_timesteps, (target.shape[0],), generator=generator, device=device
@@ -202,6 +279,9 @@ class DiffusionPolicy(nn.Module):
             eps = self.noise_net(sample, t, cond)
             sample = scheduler.step(eps, t, sample, eta=0.0).prev_sample
         actions = self.normalizer.unnormalize("action", sample)
+        reference = self._reference(obs)
+        if reference is not None:
+            actions = actions + reference.to(device)
         start = cfg.obs_horizon - 1
         chunk = actions[:, start : start + cfg.action_horizon]
         return chunk[0] if single else chunk
