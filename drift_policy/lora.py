@@ -77,7 +77,7 @@ class LoRALayer(AdaptedLayer):
         self._parameters.pop("up", None)
         self._parameters.pop("down", None)
         self.register_parameter("up", nn.Parameter(torch.zeros(m, rank, **like)))
-        self.register_parameter("down", nn.Parameter(down))
+        self.register_parameter("down", nn.Parameter(down.contiguous()))
         self.register_parameter("bias", bias)
         self.rank.fill_(rank)
 

@@ -229,11 +229,25 @@ class DaggerRunner:
     def module(self) -> nn.Module:
         return self.policy.get_submodule(self.adapt) if self.adapt else self.policy
 
-    def _new_optimizer(self) -> torch.optim.Optimizer:
+    def _new_optimizer(self, order: list[list[str]] | None = None) -> torch.optim.Optimizer:
+        """Adam over the policy's parameters; ``order`` (parameter names per group, as
+        :meth:`_optimizer_order` saved them) rebuilds a checkpointed optimizer's layout, so
+        that its saved state lands on the same tensors (rank changes reorder parameters)."""
         kwargs: dict[str, Any] = {"lr": self.config.lr}
         if self.config.fused_adam:
             kwargs["fused"] = True
-        return torch.optim.Adam(self.policy.parameters(), **kwargs)
+        if order is None:
+            return torch.optim.Adam(self.policy.parameters(), **kwargs)
+        params = dict(self.policy.named_parameters())
+        missing = [n for group in order for n in group if n not in params]
+        if missing:
+            raise ValueError(f"the checkpoint's optimizer holds unknown parameters {missing[:5]}")
+        return torch.optim.Adam([{"params": [params[n] for n in g]} for g in order], **kwargs)
+
+    def _optimizer_order(self) -> list[list[str]]:
+        assert self.optimizer is not None
+        names = {id(p): n for n, p in self.policy.named_parameters()}
+        return [[names[id(p)] for p in g["params"]] for g in self.optimizer.param_groups]
 
     def _schedule(self, top: int) -> RankSchedule:
         cfg = self.config
@@ -304,13 +318,14 @@ class DaggerRunner:
                 )
                 self.state["structure"] = {"adapter": "lora", "lora_rank": cfg.r_min}
 
-    def rank(self) -> int | None:
-        """The trainable rank now (None for full-rank algorithms)."""
+    def rank(self) -> int:
+        """The trainable rank now: the largest layer's (its full rank for full-rank
+        training)."""
         if self.algorithm.adapter == "modulation":
             return max(layer.current_rank for _, layer in _modulated(self.module))
         if lora_layers(self.module):
             return max(layer.current_rank for _, layer in lora_layers(self.module))
-        return None
+        return self._module_max_rank()
 
     # -- data ---------------------------------------------------------------------------
 
@@ -402,6 +417,7 @@ class DaggerRunner:
             "state": self.state,
             "policy": self.policy.state_dict(),
             "optimizer": self.optimizer.state_dict(),
+            "optimizer_order": self._optimizer_order(),
             "scheduler": None if self.scheduler is None else self.scheduler.state_dict(),
             "ema": None if self.ema is None else self.ema.state_dict(),
             "rng": ckpt.rng_state(
@@ -424,15 +440,18 @@ class DaggerRunner:
             )
         self.state = saved["state"]
         self._build(self.state["structure"])
+        # A new scheduler sets its first rank at construction: make it before the policy's
+        # state (which restores every layer's saved rank), and bind the optimizer after.
+        self.scheduler = self._make_scheduler() if saved["scheduler"] is not None else None
         self.policy.load_state_dict(saved["policy"])
-        self.optimizer = self._new_optimizer()
+        self.optimizer = self._new_optimizer(saved["optimizer_order"])
         self.optimizer.load_state_dict(saved["optimizer"])
+        if self.scheduler is not None:
+            self.scheduler.optimizer = self.optimizer
+            self.scheduler.load_state_dict(saved["scheduler"])
         if self.config.ema_power is not None:
             self.ema = EMA(self.policy, power=self.config.ema_power)
             self.ema.load_state_dict(saved["ema"])
-        self.scheduler = self._make_scheduler() if saved["scheduler"] is not None else None
-        if self.scheduler is not None:
-            self.scheduler.load_state_dict(saved["scheduler"])
         ckpt.set_rng_state(saved["rng"], self.rng, {"train": self.train_gen, "act": self.act_gen})
         self.clock.total = saved["clock_total"]
         count = saved["online_episodes"]

@@ -12,6 +12,12 @@ predicts each chunk relative to that observation's current frame, in the dimensi
 back to the sampled chunk. Fit the normaliser from windows then, so that it sees the relative
 targets: ``policy.fit_normalizer({"obs": {...}, "action": (N, pred_horizon, A)})``.
 
+``hidden_state_dims={"agent_pos": (9,)}`` hides dimensions of a state observation from the
+encoder (they read as zero) while the reference still uses them. Hiding the gripper's measured
+opening, which follows the last gripper command, keeps the policy from copying its own last
+command (the "copycat" failure of behaviour cloning from proprioception): on the MVS pick and
+place task a policy that saw it started closing the gripper in mid-air and never succeeded.
+
 The U-Net is ``policy.noise_net``; rank modulation is applied to it
 (``drift_policy.modulate(policy.noise_net)``). Use :class:`drift_policy.diffusion.EMA` for the
 averaged weights used at evaluation.
@@ -53,6 +59,7 @@ class PolicyConfig:
     image_widths: Sequence[int] = (32, 64, 128)
     action_reference: str | None = None
     relative_action_dims: Sequence[int] | None = None
+    hidden_state_dims: Mapping[str, Sequence[int]] | None = None
 
     def __post_init__(self) -> None:
         for name in (
@@ -87,6 +94,16 @@ class PolicyConfig:
                 raise ValueError(
                     f"PolicyConfig: relative_action_dims {dims!r} needs an action_reference and "
                     f"indices in [0, {self.action_dim})"
+                )
+        for key, dims in (self.hidden_state_dims or {}).items():
+            shape = tuple(self.obs_shapes.get(key, ()))
+            if len(shape) != 1 or not all(
+                isinstance(d, int) and not isinstance(d, bool) and 0 <= d < shape[0]
+                for d in dims
+            ):
+                raise ValueError(
+                    f"PolicyConfig: hidden_state_dims[{key!r}] = {tuple(dims)!r} needs a state "
+                    f"observation and indices within its shape, got shape {shape or 'no such key'}"
                 )
         if self.num_inference_steps > self.num_train_timesteps:
             raise ValueError(
@@ -138,6 +155,10 @@ class DiffusionPolicy(nn.Module):
             chosen = config.relative_action_dims
             mask[list(range(config.action_dim)) if chosen is None else list(chosen)] = 1.0
         self.register_buffer("relative_mask", mask, persistent=False)
+        for key in self.state_keys:
+            keep = torch.ones(shapes[key][0])
+            keep[list((config.hidden_state_dims or {}).get(key, ()))] = 0.0
+            self.register_buffer(f"_{key}_visible", keep, persistent=False)
         self.train_scheduler = DDPMScheduler(**_scheduler_config(config.num_train_timesteps))
         self.sample_scheduler = DDIMScheduler(
             **_scheduler_config(config.num_train_timesteps), set_alpha_to_one=True
@@ -200,7 +221,8 @@ class DiffusionPolicy(nn.Module):
         device = next(self.parameters()).device
         prepared = {}
         for key in self.state_keys:
-            prepared[key] = self.normalizer.normalize(key, obs[key].to(device).float())
+            visible = getattr(self, f"_{key}_visible")
+            prepared[key] = self.normalizer.normalize(key, obs[key].to(device).float()) * visible
         for key in self.image_keys:
             prepared[key] = normalize_image(obs[key].to(device))
         return self.obs_encoder(prepared)

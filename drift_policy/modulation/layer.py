@@ -173,7 +173,10 @@ class RankModulated(AdaptedLayer):
         bias: nn.Parameter | None,
     ) -> None:
         # Canonical order (factors, then bias) keeps model.parameters() in the order that
-        # rebind_optimizer produces, so optimizer state dicts line up after a restore.
+        # rebind_optimizer produces, so optimizer state dicts line up after a restore. The
+        # callers pass contiguous tensors (the decompositions return transposed views): a
+        # checkpoint loads into contiguous tensors, and the same memory layout gives the same
+        # floating-point results, so a resumed run trains bit for bit like an uninterrupted one.
         self._clear_tensors()
         for key, value in (("u", u), ("s", s), ("vh", vh), ("bias", bias)):
             self.register_parameter(key, value)
@@ -208,10 +211,10 @@ class RankModulated(AdaptedLayer):
             u64, s64, vh64 = _top_singular_triplets(matrix, target)
             frozen = torch.addmm(matrix, u64 * s64, vh64, alpha=-1.0)
             self._install_factors(
-                nn.Parameter(u64.to(dtype), requires_grad),
-                nn.Parameter(s64.to(dtype), requires_grad),
-                nn.Parameter(vh64.to(dtype), requires_grad),
-                frozen.to(dtype),
+                nn.Parameter(u64.to(dtype).contiguous(), requires_grad),
+                nn.Parameter(s64.to(dtype).contiguous(), requires_grad),
+                nn.Parameter(vh64.to(dtype).contiguous(), requires_grad),
+                frozen.to(dtype).contiguous(),
                 bias,
             )
         self.rank.fill_(target)
@@ -236,9 +239,9 @@ class RankModulated(AdaptedLayer):
         frozen = self.w_frozen
         bias = self._clear_tensors()
         self._install_factors(
-            nn.Parameter(u64.to(dtype), requires_grad),
-            nn.Parameter(s64.to(dtype), requires_grad),
-            nn.Parameter(vh64.to(dtype), requires_grad),
+            nn.Parameter(u64.to(dtype).contiguous(), requires_grad),
+            nn.Parameter(s64.to(dtype).contiguous(), requires_grad),
+            nn.Parameter(vh64.to(dtype).contiguous(), requires_grad),
             frozen,
             bias,
         )
