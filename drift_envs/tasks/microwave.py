@@ -33,7 +33,7 @@ class MicrowaveTask(Task):
     layout = Layout(rail_height=COUNTER_HEIGHT)
     scene_xml = "microwave.xml"
     ik_excluded_bodies = ("oven",)  # the oven and its door: the IK does not know them
-    environment_state_size = 7
+    environment_state_size = 10
 
     def start_targets(self) -> IKTargets:
         return IKTargets(
@@ -84,9 +84,9 @@ class MicrowaveTask(Task):
         return data.xpos[self.door_body].copy()
 
     def environment_state(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
-        return np.concatenate(
-            [[self.door_opening(data)], self.handle_frame(data)[0], self.oven_pos(data)]
-        )
+        handle = self.handle_frame(data)[0]
+        tcp = data.site_xpos[self.tcp_site]
+        return np.concatenate([[self.door_opening(data)], handle, self.oven_pos(data), handle - tcp])
 
     def is_success(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
         return self.door_opening(data) > SUCCESS_ANGLE
@@ -145,6 +145,7 @@ class MicrowaveEnv(MVSEnv):
     | 0     | door opening angle (0 closed, 2.094 at its stop)             | rad  |
     | 1-3   | handle grasp point (middle of the bar), world frame          | m    |
     | 4-6   | oven position (centre of its bottom face), world frame       | m    |
+    | 7-9   | handle grasp point minus the TCP                             | m    |
 
     ## Rewards
 

@@ -55,7 +55,10 @@ def test_observation_layout():
     state = gym.make("DriftMVS-PickPlace-v0", obs_type="state")
     obs, _ = state.reset(seed=0)
     assert set(obs) == {"agent_pos", "environment_state"}
-    assert obs["environment_state"].shape == (10,)
+    assert obs["environment_state"].shape == (16,)
+    es, tcp = obs["environment_state"], state.unwrapped.tcp_pose()[0]
+    np.testing.assert_allclose(es[10:13], es[0:3] - tcp, atol=1e-6)  # cube minus TCP
+    np.testing.assert_allclose(es[13:16], es[7:10] - es[0:3], atol=1e-6)  # target minus cube
     state.close()
 
 

@@ -58,5 +58,5 @@ def test_wheel_installs_and_runs_from_another_directory(tmp_path):
     assets = Path(lines["ASSETS"])
     assert "site-packages" in assets.parts and assets.parts[-2:] == ("_assets", "xarm7_dual")
     assert lines["SHAPE"] == "(10,)"
-    assert lines["MICROWAVE"] == "(7,)"
+    assert lines["MICROWAVE"] == "(10,)"
     assert lines["TORCH"] == "False"
