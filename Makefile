@@ -9,7 +9,7 @@ PYTEST_ARGS ?=
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv test test-fast lint format demo bench bench-rank clean
+.PHONY: venv test test-fast lint format demo expert-demo bench bench-rank clean
 
 $(STAMP): pyproject.toml Makefile
 	$(PYTHON) -m venv $(VENV)
@@ -36,8 +36,12 @@ format: $(STAMP)
 	$(BIN)/ruff format .
 	$(BIN)/ruff check --fix .
 
-## The main job: a headless rollout of the scripted expert, written to an mp4.
+## The main job, short: DRIFT-DAgger on pick and place (a few minutes on a CPU), metrics table.
 demo: $(STAMP)
+	$(BIN)/python examples/dagger.py --algo drift-dagger --preset demo --threads 1 --out runs
+
+## A headless rollout of the scripted expert, written to an mp4.
+expert-demo: $(STAMP)
 	$(BIN)/python examples/demo.py
 
 bench: $(STAMP)

@@ -66,10 +66,11 @@ class Preset:
     successful_demos_only: bool = True  # False for episodes cut too short to succeed
 
 
-# The gate compares the two proposed motions (action minus the measured pose, in normalised
-# units) and fires when their cosine similarity drops below 0.9 or the two targets are more
-# than 0.15 apart (about 5 cm, or any disagreement on the gripper). README: "DRIFT-DAgger".
-GATE = ExpertGate(cos_threshold=0.9, distance_threshold=0.15)
+# The gate (README: "DRIFT-DAgger", with the measurements behind it): the expert takes over
+# when the cosine similarity of the two normalised actions drops below 0.9, which with the MVS
+# absolute targets means a disagreement on the gripper, or when the two targets are more than
+# 0.3 apart (Euclidean, normalised units: several centimetres, or the gripper half-way off).
+GATE = ExpertGate(cos_threshold=0.9, distance_threshold=0.3)
 
 PRESETS: dict[str, Preset] = {
     "smoke": Preset(
@@ -89,30 +90,34 @@ PRESETS: dict[str, Preset] = {
         successful_demos_only=False,
     ),
     "demo": Preset(
-        demos=10,
-        policy={"down_dims": (32, 64, 128), "diffusion_step_embed_dim": 64},
+        demos=20,
+        policy={"down_dims": (32, 64, 128), "diffusion_step_embed_dim": 128},
         dagger={
-            "offline_epochs": 20,
-            "online_iterations": 4,
+            "offline_epochs": 50,
+            "online_iterations": 5,
             "batch_size": 64,
             "lr": 1e-3,
             "r_min": 16,
+            "full_rank_margin": 2,
+            "takeover_steps": 32,
             "eval_every": 0,
-            "eval_episodes": 4,
+            "eval_episodes": 10,
         },
-        eval_batch=4,
     ),
     "cpu": Preset(
-        demos=40,
+        demos=20,
         policy={"down_dims": (32, 64, 128), "diffusion_step_embed_dim": 128},
         dagger={
             "offline_epochs": 50,
             "online_iterations": 30,
+            "online_epochs": 2.0,
             "batch_size": 64,
             "lr": 1e-3,
             "r_min": 16,
+            "full_rank_margin": 2,
+            "takeover_steps": 32,
             "eval_every": 10,
-            "eval_episodes": 20,
+            "eval_episodes": 30,
         },
     ),
     "paper": Preset(
@@ -124,6 +129,7 @@ PRESETS: dict[str, Preset] = {
             "batch_size": 256,
             "lr": 1e-4,
             "r_min": 256,
+            "full_rank_margin": 32,
             "eval_every": 10,
             "eval_episodes": 50,
         },
@@ -360,7 +366,6 @@ def main(args: Args) -> dict[str, Any]:
     config = DaggerConfig(
         algo=args.algo,
         gate=GATE,
-        gate_reference="agent_pos",
         rollout_seed=10_000 + 1_000 * args.seed,
         seed=args.seed,
         device=device,

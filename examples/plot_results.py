@@ -11,6 +11,11 @@ grouped by algorithm (mean over seeds, one thin line per run):
 - ``loss.png``: training loss per epoch and iteration;
 - ``rank.png``: trainable rank of the largest layer over the run (full-rank methods: that
   layer's full rank).
+
+It also prints (and writes as ``comparison.md``) a table per algorithm: final success rate,
+expert labels, cumulative training time and mean batch times, as mean and standard deviation
+over the runs, with the ratios of the label and time means to those of ``bc`` and
+``hg-dagger`` when they are among the runs.
 """
 
 from __future__ import annotations
@@ -113,7 +118,55 @@ def main(args: Args) -> list[Path]:
         ax.set_title(f"{ylabel.capitalize()} over the run (line: offline to online)")
         ax.legend()
         written.append(_save(fig, out / name))
+    table = comparison_table(runs)
+    (out / "comparison.md").write_text(table + "\n")
+    print(table)
     return written
+
+
+def _final(records: list[dict[str, Any]]) -> dict[str, Any]:
+    evals = [r for r in records if r.get("eval_success_rate") is not None]
+    last = records[-1]
+    return {
+        "success": evals[-1]["eval_success_rate"] if evals else float("nan"),
+        "labels": last["labels_offline"] + last["labels_online"],
+        "labels_online": last["labels_online"],
+        "ct": last["ct_s"],
+        "mbt_offline": _mbt(records, "offline"),
+        "mbt_online": _mbt(records, "online"),
+        "mbt_overall": _mbt(records, "overall"),
+    }
+
+
+def comparison_table(runs: dict[str, list[list[dict[str, Any]]]]) -> str:
+    """Markdown: one row per algorithm, mean +- std over its runs."""
+    finals = {algo: [_final(r) for r in group] for algo, group in sorted(runs.items())}
+    means = {
+        algo: {k: float(np.mean([f[k] for f in rows])) for k in rows[0]}
+        for algo, rows in finals.items()
+    }
+
+    def cell(algo: str, key: str, scale: float = 1.0, spec: str = ".2f") -> str:
+        values = np.array([f[key] for f in finals[algo]]) * scale
+        return f"{values.mean():{spec}} +- {values.std():{spec}}"
+
+    def ratio(algo: str, key: str, base: str) -> str:
+        return "-" if base not in means else f"{means[algo][key] / means[base][key]:.3f}"
+
+    lines = [
+        "| algorithm | runs | final success | expert labels (online) | labels / bc "
+        "| CT (s) | CT / hg-dagger | MBT offline (ms) | MBT online (ms) | MBT overall (ms) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for algo in finals:
+        lines.append(
+            f"| {algo} | {len(finals[algo])} | {cell(algo, 'success')} "
+            f"| {cell(algo, 'labels', spec='.0f')} ({cell(algo, 'labels_online', spec='.0f')}) "
+            f"| {ratio(algo, 'labels', 'bc')} | {cell(algo, 'ct', spec='.0f')} "
+            f"| {ratio(algo, 'ct', 'hg-dagger')} | {cell(algo, 'mbt_offline', 1e3, '.1f')} "
+            f"| {cell(algo, 'mbt_online', 1e3, '.1f')} | {cell(algo, 'mbt_overall', 1e3, '.1f')} |"
+        )
+    return "\n".join(lines)
 
 
 def _mbt(records: list[dict[str, Any]], stage: str) -> float:
@@ -131,4 +184,4 @@ def _save(fig: Any, path: Path) -> Path:
 
 if __name__ == "__main__":
     for written_path in main(parse_args()):
-        print(written_path)
+        print(f"wrote {written_path}")

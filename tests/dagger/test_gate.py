@@ -87,3 +87,16 @@ def test_gate_arguments_are_checked():
         ExpertGate()(np.ones(3), np.ones(2))
     with pytest.raises(ValueError, match="reference"):
         ExpertGate()(np.ones(3), np.ones(3), reference=np.ones(2))
+
+
+def test_the_dagger_package_does_not_import_drift_envs():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, drift_policy.dagger, drift_policy\n"
+        "bad = sorted(m for m in sys.modules if m.split('.')[0] == 'drift_envs')\n"
+        "print(bad)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
