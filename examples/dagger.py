@@ -48,7 +48,7 @@ from drift_policy.dagger.rollout import RolloutConfig
 from drift_policy.diffusion import DiffusionPolicy, PolicyConfig
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import plot_results  # noqa: E402
+import plot_results
 
 OBS_TYPES = ("state", "pixels_agent_pos")
 GRIPPER_OPENING = 9  # index of the measured opening in agent_pos (drift_envs.spaces)
@@ -89,21 +89,6 @@ PRESETS: dict[str, Preset] = {
         max_episode_steps=48,
         successful_demos_only=False,
     ),
-    "demo": Preset(
-        demos=20,
-        policy={"down_dims": (32, 64, 128), "diffusion_step_embed_dim": 128},
-        dagger={
-            "offline_epochs": 50,
-            "online_iterations": 5,
-            "batch_size": 64,
-            "lr": 1e-3,
-            "r_min": 16,
-            "full_rank_margin": 2,
-            "takeover_steps": 32,
-            "eval_every": 0,
-            "eval_episodes": 10,
-        },
-    ),
     "cpu": Preset(
         demos=20,
         policy={"down_dims": (32, 64, 128), "diffusion_step_embed_dim": 128},
@@ -135,6 +120,12 @@ PRESETS: dict[str, Preset] = {
         },
     ),
 }
+
+# make demo: the cpu preset's bootstrapping, then five online iterations and one evaluation.
+PRESETS["demo"] = dataclasses.replace(
+    PRESETS["cpu"],
+    dagger={**PRESETS["cpu"].dagger, "online_iterations": 5, "eval_every": 0, "eval_episodes": 10},
+)
 
 
 @dataclasses.dataclass
@@ -273,22 +264,13 @@ def write_videos(runner: DaggerRunner, args: Args, env_id: str, kwargs: dict[str
     """``args.videos`` learner-only episodes on the first evaluation seeds, as mp4."""
     if args.videos <= 0:
         return []
-    env = gym.make(
-        env_id, **kwargs, render_mode="rgb_array", render_width=320, render_height=240
-    )
+    env = gym.make(env_id, **kwargs, render_mode="rgb_array", render_width=320, render_height=240)
     config = RolloutConfig(obs_names=runner.obs_names, obs_horizon=runner.policy.obs_horizon)
     generator = torch.Generator(device=runner.device).manual_seed(runner.config.eval_seed)
     results = []
     for k in range(args.videos):
         seed = runner.config.eval_seed + k
         path = runner.run_dir / "videos" / f"eval_seed{seed}.mp4"
-        steps = [0]
-
-        def capture(e: gym.Env, video: EpisodeVideo) -> None:
-            if steps[0] % 2 == 0:
-                video.capture(e)
-            steps[0] += 1
-
         with EpisodeVideo(path, fps=25) as video:
             episode = run_rollout(
                 env,
@@ -296,11 +278,23 @@ def write_videos(runner: DaggerRunner, args: Args, env_id: str, kwargs: dict[str
                 "learner",
                 config,
                 actor=runner.actor(generator),
-                on_step=lambda e, v=video: capture(e, v),
+                on_step=EveryOther(video).capture,
             )
         results.append({"path": str(path), "seed": seed, "success": episode.success})
     env.close()
     return results
+
+
+class EveryOther:
+    """Captures every second step into a video (25 fps from 50 Hz control)."""
+
+    def __init__(self, video: EpisodeVideo) -> None:
+        self.video, self.steps = video, 0
+
+    def capture(self, env: gym.Env) -> None:
+        if self.steps % 2 == 0:
+            self.video.capture(env)
+        self.steps += 1
 
 
 def print_table(summary: dict[str, Any]) -> None:

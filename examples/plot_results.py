@@ -30,8 +30,8 @@ from typing import Any
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
 
 @dataclasses.dataclass
@@ -84,8 +84,14 @@ def main(args: Args) -> list[Path]:
         for records in group:
             evals = [r for r in records if r.get("eval_success_rate") is not None]
             labels = [r["labels_offline"] + r["labels_online"] for r in evals]
-            ax.plot(labels, [r["eval_success_rate"] for r in evals], "o-", color=colours[algo],
-                    alpha=0.8, label=algo if records is group[0] else None)
+            ax.plot(
+                labels,
+                [r["eval_success_rate"] for r in evals],
+                "o-",
+                color=colours[algo],
+                alpha=0.8,
+                label=algo if records is group[0] else None,
+            )
     ax.set(xlabel="expert labels (offline + online)", ylabel="success rate", ylim=(-0.02, 1.02))
     ax.set_title("Success rate against expert labels")
     ax.legend()
@@ -108,8 +114,13 @@ def main(args: Args) -> list[Path]:
         for algo, group in sorted(runs.items()):
             for records in group:
                 values = [r[key] for r in records]
-                ax.plot(_step_axis(records), values, color=colours[algo], alpha=0.8,
-                        label=algo if records is group[0] else None)
+                ax.plot(
+                    _step_axis(records),
+                    values,
+                    color=colours[algo],
+                    alpha=0.8,
+                    label=algo if records is group[0] else None,
+                )
             offline = sum(r["stage"] == "offline" for r in group[0])
             ax.axvline(offline + 0.5, color="grey", lw=0.5)
         ax.set(xlabel="offline epochs, then online iterations", ylabel=ylabel)

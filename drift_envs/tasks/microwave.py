@@ -86,7 +86,9 @@ class MicrowaveTask(Task):
     def environment_state(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
         handle = self.handle_frame(data)[0]
         tcp = data.site_xpos[self.tcp_site]
-        return np.concatenate([[self.door_opening(data)], handle, self.oven_pos(data), handle - tcp])
+        return np.concatenate(
+            [[self.door_opening(data)], handle, self.oven_pos(data), handle - tcp]
+        )
 
     def is_success(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
         return self.door_opening(data) > SUCCESS_ANGLE

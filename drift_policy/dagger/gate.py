@@ -106,8 +106,7 @@ class ExpertGate:
             ref = np.asarray(reference, dtype=np.float64).ravel()
             if ref.shape != learner.shape:
                 raise ValueError(
-                    f"ExpertGate: reference {ref.shape} does not match the actions "
-                    f"{learner.shape}"
+                    f"ExpertGate: reference {ref.shape} does not match the actions {learner.shape}"
                 )
             learner, expert = learner - ref, expert - ref
         cosine = cosine_similarity(learner, expert, self.eps)

@@ -83,7 +83,7 @@ class DaggerConfig:
     tau: float | None = 0.5
     full_rank_margin: int = 0
     lora_alpha: float = 1.0
-    gate: ExpertGate = ExpertGate()
+    gate: ExpertGate = dataclasses.field(default_factory=ExpertGate)
     takeover_steps: int = 16
     gate_reference: str | None = None
     eval_every: int = 20  # online iterations between evaluations (0: only at the end)
@@ -117,7 +117,7 @@ class DaggerConfig:
             raise ValueError(f"DaggerConfig: gate must be an ExpertGate, got {self.gate!r}")
 
     @property
-    def algorithm(self):  # noqa: ANN201 - the Algorithm dataclass
+    def algorithm(self):
         return get_algorithm(self.algo)
 
     def to_dict(self) -> dict[str, Any]:
@@ -208,9 +208,7 @@ class DaggerRunner:
         self.rng = np.random.default_rng(config.seed)
         self.train_gen = torch.Generator(device=self.device).manual_seed(config.seed)
         self.act_gen = torch.Generator(device=self.device).manual_seed(config.seed + 1)
-        self.sampler = WindowSampler(
-            policy.obs_horizon, policy.pred_horizon, policy.action_horizon
-        )
+        self.sampler = WindowSampler(policy.obs_horizon, policy.pred_horizon, policy.action_horizon)
         self.rollout_config = RolloutConfig(
             obs_names=self.obs_names,
             obs_horizon=policy.obs_horizon,
@@ -420,9 +418,7 @@ class DaggerRunner:
             "optimizer_order": self._optimizer_order(),
             "scheduler": None if self.scheduler is None else self.scheduler.state_dict(),
             "ema": None if self.ema is None else self.ema.state_dict(),
-            "rng": ckpt.rng_state(
-                self.rng, {"train": self.train_gen, "act": self.act_gen}
-            ),
+            "rng": ckpt.rng_state(self.rng, {"train": self.train_gen, "act": self.act_gen}),
             "clock_total": self.clock.total,
             "online_episodes": len(self.online),
             "metrics_lines": len(self.metrics),
@@ -624,7 +620,7 @@ class DaggerRunner:
         bar.close()
 
 
-def _modulated(module: nn.Module):  # noqa: ANN202
+def _modulated(module: nn.Module):
     from drift_policy.modulation.modulate import modulated_layers
 
     return modulated_layers(module)

@@ -98,8 +98,7 @@ class PolicyConfig:
         for key, dims in (self.hidden_state_dims or {}).items():
             shape = tuple(self.obs_shapes.get(key, ()))
             if len(shape) != 1 or not all(
-                isinstance(d, int) and not isinstance(d, bool) and 0 <= d < shape[0]
-                for d in dims
+                isinstance(d, int) and not isinstance(d, bool) and 0 <= d < shape[0] for d in dims
             ):
                 raise ValueError(
                     f"PolicyConfig: hidden_state_dims[{key!r}] = {tuple(dims)!r} needs a state "

@@ -3,6 +3,7 @@ summary, and a run killed with SIGKILL and restarted."""
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import signal
@@ -70,7 +71,7 @@ def test_smoke_preset_runs_every_algorithm(dagger, tmp_path, algo):
 
     # Training time: cumulative, positive, only grows; batch times add up to it.
     ct = [r["ct_s"] for r in records]
-    assert ct[0] > 0 and all(b >= a for a, b in zip(ct, ct[1:]))
+    assert ct[0] > 0 and all(b >= a for a, b in itertools.pairwise(ct))
     assert sum(r["batch_time_sum_s"] for r in records) <= ct[-1] + 1e-9
     assert all(r["mbt_s"] > 0 and np.isfinite(r["loss"]) for r in records)
 
@@ -158,8 +159,12 @@ def test_killed_run_resumes_to_the_same_dataset(tmp_path, algo):
     killed = tmp_path / "killed"
     kills = 0
     for wait_lines in (3, 5):  # killed during the online phase, twice
-        proc = subprocess.Popen(_command(tmp_path, killed, algo), env=env,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        proc = subprocess.Popen(
+            _command(tmp_path, killed, algo),
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
         metrics = killed / "metrics.jsonl"
         deadline = time.monotonic() + 240
         while time.monotonic() < deadline and proc.poll() is None:
@@ -177,7 +182,7 @@ def test_killed_run_resumes_to_the_same_dataset(tmp_path, algo):
 
     a, b = _episodes(whole / "online.zarr"), _episodes(killed / "online.zarr")
     assert len(a) == len(b) == 5
-    for x, y in zip(a, b):
+    for x, y in zip(a, b, strict=True):
         np.testing.assert_array_equal(x["labels"], y["labels"])
         np.testing.assert_array_equal(x["actions"], y["actions"])
         np.testing.assert_array_equal(x["agent_pos"], y["agent_pos"])

@@ -99,8 +99,10 @@ def test_gated_rollout_records_who_acted_and_counts_labels(setup):
     assert labels.sum() <= 16 * episode.attrs["interventions"]
     runs = np.diff(np.concatenate([[0], labels.astype(int), [0]]))
     lengths = np.flatnonzero(runs == -1) - np.flatnonzero(runs == 1)
-    assert all(n % 16 == 0 or end == len(episode) for n, end in
-               zip(lengths, np.flatnonzero(runs == -1)))
+    assert all(
+        n % 16 == 0 or end == len(episode)
+        for n, end in zip(lengths, np.flatnonzero(runs == -1), strict=True)
+    )
     assert episode.attrs["gate_checks"] == int((~labels).sum()) + episode.attrs["interventions"]
 
     # Training windows from this episode: every target step is an expert label.

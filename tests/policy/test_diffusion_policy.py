@@ -200,3 +200,74 @@ def test_observation_encoder_mlp_and_cnn_shapes_and_gradients():
     assert changed[1] > 0 and torch.all(changed[[0, 2, 3]] == 0)
     with pytest.raises(ValueError, match="shape"):
         ObservationEncoder({"depth": (1, 4)}, obs_horizon=2)
+
+
+def _reference_policy(hidden):
+    torch.manual_seed(0)
+    config = PolicyConfig(
+        action_dim=ACTION,
+        obs_shapes={"pose": (ACTION,), "state": (STATE,)},
+        down_dims=(32, 64),
+        diffusion_step_embed_dim=32,
+        action_reference="pose",
+        relative_action_dims=(0, 1),  # dim 2 (a gripper, say) stays absolute
+        hidden_state_dims=hidden,
+    )
+    policy = DiffusionPolicy(config)
+    g = torch.Generator().manual_seed(1)
+    pose = torch.rand(64, 2, ACTION, generator=g) * 2 - 1
+    state = torch.rand(64, 2, STATE, generator=g)
+    action = pose[:, -1:] + 0.05 * torch.randn(64, 16, ACTION, generator=g)
+    policy.fit_normalizer({"obs": {"pose": pose, "state": state}, "action": action})
+    return policy, pose, state, action
+
+
+def test_action_reference_and_hidden_state_dims():
+    # The normaliser sees the relative targets in the relative dims, the absolute ones else.
+    policy, pose, state, action = _reference_policy(hidden={"pose": (0, 1, 2)})
+    relative = action - pose[:, -1:] * torch.tensor([1.0, 1.0, 0.0])
+    flat = relative.reshape(-1, ACTION)
+    mid = (flat.max(0).values + flat.min(0).values) / 2
+    torch.testing.assert_close(policy.normalizer.action_offset, mid)
+    # The pose is hidden from the network: moving it moves the predicted chunk by the same
+    # amount in the relative dims and not at all in the absolute one.
+    policy.eval()
+    obs = {"pose": pose[:4], "state": state[:4]}
+    shift = torch.tensor([0.3, -0.2, 0.5])
+    moved = {"pose": pose[:4] + shift, "state": state[:4]}
+    with torch.no_grad():
+        a = policy.predict_action(obs, generator=torch.Generator().manual_seed(2))
+        b = policy.predict_action(moved, generator=torch.Generator().manual_seed(2))
+    torch.testing.assert_close(b - a, (shift * torch.tensor([1.0, 1.0, 0.0])).expand_as(a))
+    # A visible state dimension does change the prediction.
+    nudged = {"pose": pose[:4], "state": state[:4] + 0.5}
+    with torch.no_grad():
+        c = policy.predict_action(nudged, generator=torch.Generator().manual_seed(2))
+    assert (c - a).abs().max() > 1e-4
+    # Without hiding, the network sees the pose and the shift is not a pure translation.
+    seen, pose, state, _ = _reference_policy(hidden=None)
+    seen.eval()
+    with torch.no_grad():
+        a = seen.predict_action(
+            {"pose": pose[:4], "state": state[:4]}, torch.Generator().manual_seed(2)
+        )
+        b = seen.predict_action(
+            {"pose": pose[:4] + shift, "state": state[:4]}, torch.Generator().manual_seed(2)
+        )
+    assert ((b - a) - shift * torch.tensor([1.0, 1.0, 0.0])).abs().max() > 1e-4
+    with pytest.raises(dp.PolicyInputError, match="action_reference"):
+        seen.fit_normalizer({"action": action[:, 0], "pose": pose[:, 0], "state": state[:, 0]})
+
+
+def test_reference_and_hidden_dims_are_checked():
+    base = {"action_dim": ACTION, "obs_shapes": {"pose": (ACTION,), "state": (STATE,)}}
+    with pytest.raises(ValueError, match="action_reference 'state'"):
+        PolicyConfig(**base, action_reference="state")
+    with pytest.raises(ValueError, match="relative_action_dims"):
+        PolicyConfig(**base, relative_action_dims=(0,))
+    with pytest.raises(ValueError, match="relative_action_dims"):
+        PolicyConfig(**base, action_reference="pose", relative_action_dims=(3,))
+    with pytest.raises(ValueError, match=r"hidden_state_dims\['state'\]"):
+        PolicyConfig(**base, hidden_state_dims={"state": (4,)})
+    with pytest.raises(ValueError, match=r"hidden_state_dims\['nope'\]"):
+        PolicyConfig(**base, hidden_state_dims={"nope": (0,)})
