@@ -25,7 +25,7 @@ def test_collects_successful_demonstrations_with_a_video(tmp_path, capsys):
     np.testing.assert_array_equal(dataset.expert_label_counts, dataset.lengths)
     assert [e.attrs["seed"] for e in dataset] == [0, 1, 2]
     assert dataset[0].observation("pixels/viewpoint").shape == (dataset.lengths[0], 32, 32, 3)
-    assert dataset[0].observation("environment_state").shape == (dataset.lengths[0], 10)
+    assert dataset[0].observation("environment_state").shape == (dataset.lengths[0], 16)
     videos = sorted(tmp_path.glob("*.mp4"))
     assert [v.name for v in videos] == ["demos_000.mp4"]
     frames = [frame for frame in imageio.get_reader(videos[0])]
