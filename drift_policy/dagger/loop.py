@@ -58,7 +58,14 @@ from drift_policy.dagger.windows import WindowSampler
 from drift_policy.diffusion.ema import EMA
 from drift_policy.lora import inject_lora, lora_layers
 from drift_policy.modulation.layer import Resplit
-from drift_policy.modulation.modulate import max_rank, modulate, set_rank, trainable_count
+from drift_policy.modulation.modulate import (
+    max_rank,
+    modulate,
+    modulated_layers,
+    set_rank,
+    trainable_count,
+)
+from drift_policy.modulation.spec import LayerSpec
 from drift_policy.optim import rebind_optimizer
 from drift_policy.schedules import DECAYS, RankSchedule, RankScheduler
 
@@ -196,6 +203,7 @@ class DaggerRunner:
         self.device = torch.device(config.device)
         self.policy = policy.to(self.device)
         self.adapt = adapt
+        self.full_rank = self._module_max_rank()  # checks that there is something to adapt
         self.env, self.expert = env, expert
         self.demos, self.online = demos, online
         self.obs_names = dict(obs_names)
@@ -271,12 +279,11 @@ class DaggerRunner:
         if algo.adapter == "modulation":
             return {"adapter": "modulation"}
         if algo.adapter == "lora" and algo.scheduled:
-            return {"adapter": "lora", "lora_rank": cfg.r_max or self._module_max_rank()}
+            return {"adapter": "lora", "lora_rank": cfg.r_max or self.full_rank}
         return {"adapter": "none"}
 
     def _module_max_rank(self) -> int:
-        from drift_policy.modulation.spec import LayerSpec
-
+        """The largest full rank of the adapted module's Conv1d layers (before any adapter)."""
         ranks = [
             LayerSpec.from_layer(m, n).max_rank
             for n, m in self.module.named_modules()
@@ -320,10 +327,11 @@ class DaggerRunner:
         """The trainable rank now: the largest layer's (its full rank for full-rank
         training)."""
         if self.algorithm.adapter == "modulation":
-            return max(layer.current_rank for _, layer in _modulated(self.module))
-        if lora_layers(self.module):
-            return max(layer.current_rank for _, layer in lora_layers(self.module))
-        return self._module_max_rank()
+            return max(layer.current_rank for _, layer in modulated_layers(self.module))
+        adapters = lora_layers(self.module)
+        if adapters:
+            return max(layer.current_rank for _, layer in adapters)
+        return self.full_rank
 
     # -- data ---------------------------------------------------------------------------
 
@@ -618,9 +626,3 @@ class DaggerRunner:
                 sr=record.get("eval_success_rate", "-"),
             )
         bar.close()
-
-
-def _modulated(module: nn.Module):
-    from drift_policy.modulation.modulate import modulated_layers
-
-    return modulated_layers(module)
