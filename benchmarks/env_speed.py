@@ -60,7 +60,7 @@ def available_backends(wanted: tuple[str, ...]) -> tuple[str, ...]:
     """The wanted backends whose packages are installed (placo is an optional extra)."""
     missing = [b for b in wanted if b == "placo" and importlib.util.find_spec("placo") is None]
     for backend in missing:
-        print(f'{backend}: not installed (pip install "drift[placo]"), left out')
+        print(f'{backend}: not installed (pip install "drift-mvs[placo]"), left out')
     return tuple(b for b in wanted if b not in missing)
 
 

@@ -52,7 +52,7 @@ try:
     from zarr.storage import LocalStore
 except ImportError as exc:  # pragma: no cover - depends on the installed extras
     raise ImportError(
-        "drift_envs.data needs zarr>=3 (the 'data' extra): pip install 'drift[data]'"
+        "drift_envs.data needs zarr>=3 (the 'data' extra): pip install 'drift-mvs[data]'"
     ) from exc
 
 FORMAT = "drift-episodes"

@@ -21,7 +21,7 @@ def make_ik_backend(name: str, model: mujoco.MjModel, **kwargs: Any) -> IKBacken
         from drift_envs.ik.mink_backend import MinkIK
 
         return MinkIK(model, **kwargs)
-    if name == "placo":  # needs the optional extra: pip install "drift[placo]"
+    if name == "placo":  # needs the optional extra: pip install "drift-mvs[placo]"
         from drift_envs.ik.placo_backend import PlacoIK
 
         return PlacoIK(model, **kwargs)

@@ -1,6 +1,6 @@
 """Camera-pointing IK for both arms with placo: the mink backend's QP, built from placo tasks.
 
-Needs the optional extra ``placo`` (placo and pin 3.8.0): ``pip install "drift[placo]"``.
+Needs the optional extra ``placo`` (placo and pin 3.8.0): ``pip install "drift-mvs[placo]"``.
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ try:
 except ImportError as exc:  # the optional extra is not installed
     raise MissingDependencyError(
         f'ik_backend="placo" needs the optional dependencies placo and pin==3.8.0 ({exc}); '
-        'install them with: pip install "drift[placo]"'
+        'install them with: pip install "drift-mvs[placo]"'
     ) from exc
 
 CAMERA_AXIS = np.array([0.0, 0.0, -1.0])  # a MuJoCo camera looks along its -z axis

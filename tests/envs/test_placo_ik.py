@@ -129,7 +129,7 @@ def test_asking_for_placo_without_it_says_how_to_install_it():
         [sys.executable, "-c", script], capture_output=True, text=True, timeout=120
     )
     assert result.returncode == 0, result.stderr
-    assert 'pip install "drift[placo]"' in result.stdout
+    assert 'pip install "drift-mvs[placo]"' in result.stdout
     assert "placo" in result.stdout.split("ERROR:")[1]
     assert "mink env works" in result.stdout
 
