@@ -114,11 +114,22 @@ class RankSchedule:
 class RankScheduler:
     """Sets a model's trainable rank once per epoch, keeping its optimizer consistent.
 
-    ``step()`` at the end of every epoch advances the epoch count, sets the rank to
-    ``schedule.rank_at(epoch)`` (by rank modulation, or with ``method="lora"`` by merging and
-    re-injecting LoRA adapters) and rebinds ``optimizer``. Construction sets ``rank_at(0)``.
-    ``state_dict``/``load_state_dict`` carry the epoch count for resuming a run (the model's
-    own state dict carries the layers' ranks).
+    Construction only checks its arguments: it does not touch the model. ``start()`` applies
+    the first rank, ``schedule.rank_at(0)``, before the first epoch of a fresh run; ``step()``
+    at the end of every epoch advances the epoch count and sets ``schedule.rank_at(epoch)``
+    (by rank modulation, or with ``method="lora"`` by merging and re-injecting LoRA adapters),
+    rebinding ``optimizer``::
+
+        scheduler = RankScheduler(model, schedule, optimizer=opt)
+        scheduler.start()          # rank_at(0), before the first epoch
+        for epoch in range(epochs):
+            train_one_epoch()
+            scheduler.step()       # the rank of the next epoch
+
+    To resume, construct it again and call ``load_state_dict`` instead of ``start()`` (the
+    model's own state dict carries the layers' ranks, so nothing is re-split). ``step()`` on
+    a scheduler that was neither started nor loaded raises :class:`ScheduleError`: the first
+    epoch would otherwise train at whatever rank the model had.
     """
 
     def __init__(
@@ -156,7 +167,7 @@ class RankScheduler:
         self.moments = moments
         self.epoch = 0
         self.rank = schedule.rank_at(0)
-        self._apply(self.rank)
+        self.started = False
 
     def _apply(self, rank: int) -> None:
         if self.method == "lora":
@@ -166,8 +177,21 @@ class RankScheduler:
             return
         set_rank(self.model, rank, optimizer=self.optimizer, moments=self.moments)
 
+    def start(self) -> int:
+        """Set the current epoch's rank (``rank_at(0)`` for a new scheduler) on the model;
+        returns it. Call once, before the first epoch of a fresh run."""
+        self.rank = self.schedule.rank_at(self.epoch)
+        self._apply(self.rank)
+        self.started = True
+        return self.rank
+
     def step(self) -> int:
         """Advance one epoch; returns the rank now set."""
+        if not self.started:
+            raise ScheduleError(
+                "RankScheduler.step(): the scheduler was not started; call scheduler.start() "
+                "before the first epoch (or load_state_dict(...) to resume a run)"
+            )
         self.epoch += 1
         rank = self.schedule.rank_at(self.epoch)
         if rank != self.rank:
@@ -180,10 +204,11 @@ class RankScheduler:
 
     def load_state_dict(self, state: dict[str, int]) -> None:
         """Resume at ``state["epoch"]``; the model's layers are restored from its own state
-        dict, so nothing is re-split here."""
+        dict, so nothing is re-split here (and ``start()`` is not needed)."""
         epoch = int(state["epoch"])
         self.epoch = epoch
         self.rank = self.schedule.rank_at(epoch)
+        self.started = True
 
 
 def schedule_values(schedule: RankSchedule, epochs: int | None = None) -> list[int]:

@@ -1,8 +1,8 @@
 """Collect scripted-expert demonstrations into a zarr episode dataset, headless.
 
-    python examples/collect_demos.py --task pick_place --episodes 100 --out demos.zarr
-    python examples/collect_demos.py --task microwave --episodes 50 --out mw.zarr --video 3
-    python examples/collect_demos.py --episodes 100 --action-noise 0.005 --obs-type state
+    .venv/bin/python examples/collect_demos.py --task pick_place --episodes 100 --out demos.zarr
+    .venv/bin/python examples/collect_demos.py --task microwave --episodes 50 --video 3
+    .venv/bin/python examples/collect_demos.py --episodes 100 --action-noise 0.005 --obs-type state
 
 Episode k starts from ``reset(seed=seed + k)`` and the expert (``drift_envs.make_expert``)
 acts until the episode ends. With ``--action-noise s`` the executed action is the expert's
@@ -22,74 +22,210 @@ until ``--episodes`` successful ones are stored (at most ``--max-attempts`` trie
 records which (``failed_episodes``), the noise, and at the end how many attempts it took;
 each episode records its seed and attempt number.
 
-``--video N`` writes the first N attempts as mp4s (overview and arm camera side by side)
-next to the dataset.
+Seeds: the DAgger example keeps demonstrations on seeds 0 .. 9999, apart from its online
+rollouts (10000 and up) and its validation and test evaluations (100000 and 200000 up; see
+``drift_policy.dagger.seeds``). :func:`collect` is the collection loop that
+``examples/dagger.py`` uses too.
 """
 
 from __future__ import annotations
 
-import argparse
-from dataclasses import asdict, dataclass
+import dataclasses
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal
 
-import gymnasium as gym
-import numpy as np
-from tqdm import tqdm
+import cli
 
-import drift_envs
-from drift_envs.data import EpisodeDataset, EpisodeRecorder
-from drift_envs.video import EpisodeVideo
+if TYPE_CHECKING:
+    import gymnasium as gym
 
-OBS_TYPES = ("pixels_agent_pos", "pixels", "state")
+    from drift_envs.data import EpisodeDataset
+
+Task = Literal["pick_place", "microwave"]  # drift_envs.TASKS (a test keeps the two equal)
+ObsType = Literal["pixels_agent_pos", "pixels", "state"]
 
 
-@dataclass
+@dataclasses.dataclass
 class Args:
-    task: str = "pick_place"  # one of drift_envs.TASKS
-    episodes: int = 100  # episodes to store
+    task: Task = "pick_place"
+    """the task (drift_envs.TASKS)"""
+    episodes: int = 100
+    """episodes to store"""
     out: str = "demos.zarr"
-    seed: int = 0  # episode k is reset with seed + k
-    obs_type: str = "pixels_agent_pos"  # agent_pos and environment_state are always stored
+    """path of the zarr dataset to write"""
+    seed: int = 0
+    """first reset seed: attempt k resets with seed + k (also seeds the action noise)"""
+    obs_type: ObsType = "pixels_agent_pos"
+    """the env's observations (agent_pos and environment_state are stored in any case)"""
     width: int = 96
+    """image width in pixels (pixel observations)"""
     height: int = 96
-    action_noise: float = 0.0  # std of Gaussian noise on the executed actions
-    keep_failed: bool = False  # store failed episodes too (default: discard and go on)
-    max_attempts: int = 0  # give up after this many episodes (0: 2 * episodes + 10)
-    video: int = 0  # write the first N attempts as mp4
+    """image height in pixels (pixel observations)"""
+    action_noise: float = 0.0
+    """standard deviation of Gaussian noise added to the executed actions (normalised
+    units); the expert's own action is stored as the label"""
+    keep_failed: bool = False
+    """store failed episodes too (otherwise they are discarded and collection goes on)"""
+    max_attempts: int | None = None
+    """give up after this many episodes (none: 2 * episodes + 10)"""
+    video: int = 0
+    """how many of the first attempts to write as mp4 files next to the dataset (a count,
+    not a path: OUT_STEM_000.mp4, ...)"""
     overwrite: bool = False
+    """replace an existing dataset at --out"""
     progress: bool = True
+    """show a progress bar"""
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    defaults = Args()
-    parser.add_argument("--task", choices=sorted(drift_envs.TASKS), default=defaults.task)
-    parser.add_argument("--episodes", type=int, default=defaults.episodes)
-    parser.add_argument("--out", default=defaults.out)
-    parser.add_argument("--seed", type=int, default=defaults.seed)
-    parser.add_argument("--obs-type", choices=OBS_TYPES, default=defaults.obs_type)
-    parser.add_argument("--width", type=int, default=defaults.width)
-    parser.add_argument("--height", type=int, default=defaults.height)
-    parser.add_argument("--action-noise", type=float, default=defaults.action_noise)
-    parser.add_argument("--keep-failed", action="store_true")
-    parser.add_argument("--max-attempts", type=int, default=defaults.max_attempts)
-    parser.add_argument("--video", type=int, default=defaults.video)
-    parser.add_argument("--overwrite", action="store_true")
-    parser.add_argument("--no-progress", dest="progress", action="store_false")
-    return Args(**vars(parser.parse_args(argv)))
+    return cli.parse(Args, argv, __doc__.split("\n\n")[0])
 
 
-def main(args: Args) -> dict:
+@dataclasses.dataclass(frozen=True)
+class Collection:
+    """What a collection did."""
+
+    attempts: int
+    successes: int
+    stored: int
+    stored_steps: int
+
+    @property
+    def success_rate(self) -> float:
+        return self.successes / self.attempts if self.attempts else 0.0
+
+
+def collect(
+    env: gym.Env,
+    dataset: EpisodeDataset,
+    episodes: int,
+    first_seed: int = 0,
+    keep_failed: bool = False,
+    max_attempts: int | None = None,
+    action_noise: float = 0.0,
+    video_path: Callable[[int], Path | None] | None = None,
+    progress: bool = True,
+    desc: str = "demonstrations",
+) -> Collection:
+    """The expert's episodes from ``reset(seed=first_seed + k)`` into ``dataset`` until it
+    holds ``episodes`` more (failed ones only with ``keep_failed``) or ``max_attempts``
+    (default ``2 * episodes + 10``) attempts were made. ``video_path(attempt)`` names an mp4
+    for an attempt to film (None: not filmed); the env must render then."""
+    import numpy as np
+    from tqdm import tqdm
+
+    import drift_envs
+    from drift_envs.data import EpisodeRecorder
+    from drift_envs.video import EpisodeVideo
+
+    expert, recorder = drift_envs.make_expert(env), EpisodeRecorder(env)
+    noise = np.random.default_rng(first_seed)
+    limit = 2 * episodes + 10 if max_attempts is None else max_attempts
+    attempts = successes = stored = steps = 0
+    with tqdm(total=episodes, desc=desc, unit="episode", disable=not progress) as bar:
+        while stored < episodes and attempts < limit:
+            seed = first_seed + attempts
+            recorder.reset(seed=seed)
+            expert.reset()
+            path = video_path(attempts) if video_path is not None else None
+            video = EpisodeVideo(path) if path is not None else None
+            while not recorder.done:
+                if video is not None and len(recorder) % 2 == 0:
+                    video.capture(env)
+                label = expert.act()
+                action = label
+                if action_noise:
+                    action = label + noise.normal(0.0, action_noise, label.shape)
+                    action = np.clip(action, -1.0, 1.0).astype(np.float32)
+                recorder.step(action, label=label, is_expert_label=True)
+            episode = recorder.episode(attrs={"seed": seed, "attempt": attempts})
+            if video is not None:
+                video.capture(env)
+                video.close()
+            attempts += 1
+            successes += episode.success
+            keep = episode.success or keep_failed
+            if keep:
+                dataset.append(episode)
+                stored += 1
+                steps += len(episode)
+            # The postfix first, then the count, so that one refresh shows both up to date.
+            rate = f"{successes / attempts:.2f}"
+            bar.set_postfix(success_rate=rate, attempts=attempts, refresh=False)
+            if keep:
+                bar.update(1)
+            else:
+                bar.refresh()
+    return Collection(attempts, successes, stored, steps)
+
+
+def cached(
+    path: Path,
+    env_id: str,
+    env_kwargs: dict[str, Any],
+    episodes: int,
+    keep_failed: bool = False,
+    max_attempts: int | None = None,
+    progress: bool = True,
+) -> EpisodeDataset:
+    """A dataset of at least ``episodes`` expert episodes (seeds 0, 1, ...) at ``path``,
+    collected there on first use (failed ones only with ``keep_failed``) and reused after.
+
+    Written aside and renamed, so runs started side by side never see half a dataset.
+    """
+    import os
+    import shutil
+
+    import gymnasium as gym
+
+    from drift_envs.data import EpisodeDataset
+
+    if path.exists():
+        dataset = EpisodeDataset.open(path)
+        if len(dataset) < episodes:
+            raise ValueError(f"{path} holds {len(dataset)} episodes, fewer than {episodes}")
+        print(f"demonstrations: {episodes} of the {len(dataset)} episodes cached in {path}")
+        return dataset
+    staging = path.with_name(f".{path.name}.{os.getpid()}.collecting")
+    env = gym.make(env_id, **env_kwargs)
+    dataset = EpisodeDataset.create(
+        staging,
+        env_id=env_id,
+        env_kwargs=env_kwargs,
+        overwrite=True,
+        metadata={
+            "source": "scripted expert, examples/collect_demos.py",
+            "failed_episodes": "kept" if keep_failed else "discarded",
+        },
+    )
+    result = collect(env, dataset, episodes, 0, keep_failed, max_attempts, progress=progress)
+    dataset.update_metadata(collection={**dataclasses.asdict(result), "first_seed": 0})
+    dataset.close()
+    env.close()
+    if result.stored < episodes:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise RuntimeError(f"the expert succeeded only {result.stored} times in {result.attempts}")
+    try:
+        os.rename(staging, path)
+        print(f"demonstrations: {episodes} episodes collected into {path}")
+    except OSError:  # another run finished the same collection first
+        shutil.rmtree(staging, ignore_errors=True)
+    return EpisodeDataset.open(path)
+
+
+def main(args: Args) -> dict[str, Any]:
     if args.episodes < 1 or args.action_noise < 0 or args.video < 0:
         raise ValueError(f"need episodes >= 1, action_noise >= 0, video >= 0; got {args}")
+    import gymnasium as gym
+
+    import drift_envs
+    from drift_envs.data import EpisodeDataset
+
     env_id = drift_envs.TASKS[args.task]
     env_kwargs = {"obs_type": args.obs_type, "width": args.width, "height": args.height}
     video_kwargs = {"render_mode": "rgb_array", "render_width": 480, "render_height": 360}
     env = gym.make(env_id, **env_kwargs, **(video_kwargs if args.video else {}))
-    expert = drift_envs.make_expert(env)
-    recorder = EpisodeRecorder(env)
-    noise = np.random.default_rng(args.seed)
-    max_attempts = args.max_attempts or 2 * args.episodes + 10
     out = Path(args.out)
     dataset = EpisodeDataset.create(
         out,
@@ -104,55 +240,35 @@ def main(args: Args) -> dict:
         },
     )
 
-    attempts, successes = 0, 0
-    bar = tqdm(total=args.episodes, unit="episode", disable=not args.progress)
-    while len(dataset) < args.episodes and attempts < max_attempts:
-        seed = args.seed + attempts
-        recorder.reset(seed=seed)
-        expert.reset()
-        video = (
-            EpisodeVideo(out.with_name(f"{out.stem}_{attempts:03d}.mp4"))
-            if attempts < args.video
-            else None
-        )
-        while not recorder.done:
-            if video is not None and len(recorder) % 2 == 0:
-                video.capture(env)
-            label = expert.act()
-            action = label
-            if args.action_noise:
-                action = label + noise.normal(0.0, args.action_noise, label.shape)
-                action = np.clip(action, -1.0, 1.0).astype(np.float32)
-            recorder.step(action, label=label, is_expert_label=True)
-        episode = recorder.episode(attrs={"seed": seed, "attempt": attempts})
-        if video is not None:
-            video.capture(env)
-            video.close()
-        attempts += 1
-        successes += episode.success
-        if episode.success or args.keep_failed:
-            dataset.append(episode)
-            bar.update(1)
-        bar.set_postfix(success_rate=f"{successes / attempts:.2f}", attempts=attempts)
-    bar.close()
-    env.close()
+    def video_path(attempt: int) -> Path | None:
+        return out.with_name(f"{out.stem}_{attempt:03d}.mp4") if attempt < args.video else None
 
-    summary = {
-        "attempts": attempts,
-        "successes": successes,
-        "success_rate": successes / attempts,
-        "stored": len(dataset),
-        "stored_steps": int(dataset.lengths.sum()),
-    }
-    dataset.update_metadata(collection={**summary, "args": asdict(args)})
+    result = collect(
+        env,
+        dataset,
+        args.episodes,
+        first_seed=args.seed,
+        keep_failed=args.keep_failed,
+        max_attempts=args.max_attempts,
+        action_noise=args.action_noise,
+        video_path=video_path,
+        progress=args.progress,
+        desc=args.task,
+    )
+    env.close()
+    summary = {**dataclasses.asdict(result), "success_rate": result.success_rate}
+    dataset.update_metadata(collection={**summary, "args": dataclasses.asdict(args)})
     dataset.close()
     print(
-        f"{args.task}: success rate {summary['success_rate']:.2f} ({successes}/{attempts} "
-        f"attempts); stored {summary['stored']} episodes ({summary['stored_steps']} steps, "
-        f"failed episodes {'kept' if args.keep_failed else 'discarded'}) in {out}"
+        f"{args.task}: success rate {result.success_rate:.2f} ({result.successes}/"
+        f"{result.attempts} attempts); stored {result.stored} episodes ({result.stored_steps} "
+        f"steps, failed episodes {'kept' if args.keep_failed else 'discarded'}) in {out}"
     )
-    if len(dataset) < args.episodes:
-        print(f"warning: only {len(dataset)} of {args.episodes} episodes after {attempts} attempts")
+    if result.stored < args.episodes:
+        print(
+            f"warning: only {result.stored} of {args.episodes} episodes after "
+            f"{result.attempts} attempts"
+        )
     return summary
 
 

@@ -1,9 +1,13 @@
-"""The paper's figures from DAgger run folders, as PNG (matplotlib, headless).
+"""The paper's figures and a comparison table from DAgger run folders (matplotlib, headless).
 
-    python examples/plot_results.py runs/pick_place-state-cpu/* --out runs/plots
+    .venv/bin/python examples/plot_results.py runs/pick_place-state-cpu/* --out runs/plots
 
-Reads each run's ``metrics.jsonl`` (written by ``examples/dagger.py``) and draws, with runs
-grouped by algorithm (mean over seeds, one thin line per run):
+Reads each run's ``metrics.jsonl`` (written by ``examples/dagger.py``) and groups the runs by
+*variant*: the algorithm and every setting that differs from its preset, as the run's
+``settings.json`` records it (the folder name without the seed, e.g.
+``drift-dagger-decay=linear``), so two variants are never averaged into one row; folders
+without ``settings.json`` (older runs) are grouped by algorithm. It draws, per variant (one
+thin line per run):
 
 - ``success_vs_labels.png``: evaluation success rate against expert labels (offline plus
   online) at each evaluation;
@@ -12,43 +16,54 @@ grouped by algorithm (mean over seeds, one thin line per run):
 - ``rank.png``: trainable rank of the largest layer over the run (full-rank methods: that
   layer's full rank).
 
-It also prints (and writes as ``comparison.md``) a table per algorithm: final success rate,
-expert labels, cumulative training time and mean batch times, as mean and standard deviation
-over the runs, with the ratios of the label and time means to those of ``bc`` and
-``hg-dagger`` when they are among the runs.
+``examples/dagger.py`` prints a single run's figures with :func:`print_run`. This script also
+prints (and writes as ``comparison.md``) a table with one row per variant: final
+success rate, task duration (the paper's MSD) over all episodes (a failure counts at the
+step cap) and over successful ones, expert labels, cumulative training time and mean batch
+times, with the ratios of the label and time means to those of ``bc`` and ``hg-dagger`` when
+they are among the runs. Spread convention: ``+-`` is the sample standard deviation over the
+runs (seeds) of a variant; a variant with a single run shows its value alone.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
-from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
-import matplotlib
+import cli
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
-import numpy as np
+SPREAD_NOTE = (
+    "Mean +- sample standard deviation over the runs (seeds) of each variant; a variant with "
+    "one run shows its value alone. Durations: each run's mean task duration (steps) at its "
+    "final evaluation, over all episodes (a failure counts at the step cap) or over the "
+    "successful ones only."
+)
 
 
 @dataclasses.dataclass
 class Args:
     run_dirs: list[str]
+    """run folders (each with a metrics.jsonl; others are skipped)"""
     out: str = "plots"
+    """folder for the PNG figures and comparison.md"""
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("run_dirs", nargs="+")
-    parser.add_argument("--out", default="plots")
-    ns = parser.parse_args(argv)
-    return Args(run_dirs=ns.run_dirs, out=ns.out)
+    return cli.parse(Args, argv, __doc__.split("\n\n")[0])
 
 
-def load_run(run_dir: Path) -> list[dict[str, Any]]:
+@dataclasses.dataclass
+class Run:
+    """One run folder's records and the variant it belongs to."""
+
+    path: Path
+    variant: str
+    records: list[dict[str, Any]]
+
+
+def load_run(run_dir: Path) -> Run:
     records = []
     with open(run_dir / "metrics.jsonl") as f:
         for line in f:
@@ -56,141 +71,215 @@ def load_run(run_dir: Path) -> list[dict[str, Any]]:
                 records.append(json.loads(line))
     if not records:
         raise ValueError(f"{run_dir}/metrics.jsonl holds no record")
-    return records
+    settings = run_dir / "settings.json"
+    variant = json.loads(settings.read_text())["variant"] if settings.exists() else None
+    return Run(run_dir, variant or records[-1]["algo"], records)
 
 
-def _step_axis(records: list[dict[str, Any]]) -> np.ndarray:
-    """Epochs, then iterations, as one axis of training units."""
-    return np.arange(1, len(records) + 1)
-
-
-def main(args: Args) -> list[Path]:
-    runs: dict[str, list[list[dict[str, Any]]]] = defaultdict(list)
-    for run_dir in args.run_dirs:
+def group_runs(run_dirs: list[str] | list[Path]) -> dict[str, list[Run]]:
+    """The runs among ``run_dirs`` (folders with a metrics.jsonl), by variant."""
+    groups: dict[str, list[Run]] = {}
+    for run_dir in run_dirs:
         path = Path(run_dir)
-        if not (path / "metrics.jsonl").is_file():
-            continue
-        records = load_run(path)
-        runs[records[-1]["algo"]].append(records)
-    if not runs:
-        raise ValueError(f"no run folder with a metrics.jsonl among {args.run_dirs}")
-    out = Path(args.out)
+        if (path / "metrics.jsonl").is_file():
+            run = load_run(path)
+            groups.setdefault(run.variant, []).append(run)
+    if not groups:
+        raise ValueError(f"no run folder with a metrics.jsonl among {list(run_dirs)}")
+    return dict(sorted(groups.items()))
+
+
+def _mbt(records: list[dict[str, Any]], stage: str) -> float | None:
+    rows = [r for r in records if stage == "overall" or r["stage"] == stage]
+    batches = sum(r["batches"] for r in rows)
+    return sum(r["batch_time_sum_s"] for r in rows) / batches if batches else None
+
+
+def final_figures(run: Run) -> dict[str, float | None]:
+    """One run's figures for the table."""
+    from drift_policy.dagger.metrics import task_durations
+
+    evals = [r for r in run.records if r.get("eval_success_rate") is not None]
+    final = evals[-1] if evals else {}
+    msd = task_durations(final.get("eval_durations", []), final.get("eval_successes", []))
+    last = run.records[-1]
+    return {
+        "success": final.get("eval_success_rate"),
+        "duration_all": msd.all.mean,
+        "duration_success": msd.success.mean,
+        "labels": last["labels_offline"] + last["labels_online"],
+        "labels_online": last["labels_online"],
+        "ct": last["ct_s"],
+        "mbt_offline": _mbt(run.records, "offline"),
+        "mbt_online": _mbt(run.records, "online"),
+        "mbt_overall": _mbt(run.records, "overall"),
+    }
+
+
+def spread(values: list[float | None], spec: str, scale: float = 1.0) -> str:
+    """``mean +- sample std`` of the values that are not None (one value: alone)."""
+    import numpy as np
+
+    kept = np.array([v for v in values if v is not None], dtype=np.float64) * scale
+    if kept.size == 0:
+        return "-"
+    if kept.size == 1:
+        return f"{kept[0]:{spec}}"
+    return f"{kept.mean():{spec}} +- {kept.std(ddof=1):{spec}}"
+
+
+def comparison_table(groups: dict[str, list[Run]]) -> str:
+    """Markdown: one row per variant (see the module docstring), then the spread note."""
+    import numpy as np
+
+    figures = {variant: [final_figures(run) for run in runs] for variant, runs in groups.items()}
+
+    def mean(variant: str, key: str) -> float:
+        return float(np.mean([f[key] for f in figures[variant] if f[key] is not None]))
+
+    def ratio(variant: str, key: str, base: str) -> list[str]:
+        return [f"{mean(variant, key) / mean(base, key):.3f}"] if base in figures else []
+
+    header = ["variant", "runs", "final success", "duration, all (steps)"]
+    header += ["duration, successes (steps)", "expert labels", "online labels"]
+    header += ["labels / bc"] if "bc" in figures else []
+    header += ["CT (s)"] + (["CT / hg-dagger"] if "hg-dagger" in figures else [])
+    header += ["MBT offline (ms)", "MBT online (ms)", "MBT overall (ms)"]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for variant, rows in figures.items():
+
+        def cell(key: str, spec: str, scale: float = 1.0, rows: list = rows) -> str:
+            return spread([r[key] for r in rows], spec, scale)
+
+        cells = [variant, str(len(rows)), cell("success", ".2f"), cell("duration_all", ".1f")]
+        cells += [cell("duration_success", ".1f"), cell("labels", ".0f")]
+        cells += [cell("labels_online", ".0f"), *ratio(variant, "labels", "bc")]
+        cells += [cell("ct", ".0f"), *ratio(variant, "ct", "hg-dagger")]
+        cells += [cell(f"mbt_{stage}", ".1f", 1e3) for stage in ("offline", "online", "overall")]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join([*lines, "", SPREAD_NOTE])
+
+
+def print_run(summary: dict[str, Any], title: str) -> None:
+    """One run's figures (its ``summary.json``), once, as a key/value table."""
+
+    def fmt(value: Any, spec: str = ".3f", scale: float = 1.0) -> str:
+        if value is None:
+            return "-"
+        return format(value * scale if scale != 1.0 else value, spec)
+
+    def msd(kind: str) -> str:
+        mean, std = summary[f"final_duration_{kind}_mean"], summary[f"final_duration_{kind}_std"]
+        return f"{fmt(mean, '.1f')} +- {fmt(std, '.1f')}"
+
+    seeds = summary.get("eval_seeds") or []
+    split = f"{summary.get('eval_split')} seeds {seeds[0]}-{seeds[-1]}" if seeds else "-"
+    rows = [
+        ("algorithm", summary["algo"]),
+        ("success rate", fmt(summary["final_success_rate"], ".2f")),
+        ("episodes evaluated", f"{fmt(summary['final_eval_episodes'], 'd')} ({split})"),
+        ("duration, all episodes (steps)", msd("all")),
+        ("duration, successes only (steps)", msd("success")),
+        ("expert labels offline", fmt(summary["labels_offline"], "d")),
+        ("expert labels online", fmt(summary["labels_online"], "d")),
+        ("interventions", fmt(summary["interventions"], "d")),
+        ("cumulative training time (s)", fmt(summary["ct_s"], ".1f")),
+        ("mean batch time offline (ms)", fmt(summary["mbt_offline_s"], ".1f", 1e3)),
+        ("mean batch time online (ms)", fmt(summary["mbt_online_s"], ".1f", 1e3)),
+        ("mean batch time overall (ms)", fmt(summary["mbt_all_s"], ".1f", 1e3)),
+        ("final trainable rank", fmt(summary["final_rank"], "d")),
+        ("final trainable parameters", fmt(summary["final_trainable"], "d")),
+    ]
+    print(f"\n{title}")
+    width = max(len(name) for name, _ in rows)
+    for name, value in rows:
+        print(f"{name:<{width}}  {value}")
+    print(
+        "(durations: mean +- sample standard deviation over the evaluation episodes; a failed "
+        "episode counts at the step cap in 'all episodes')"
+    )
+
+
+def write_plots(groups: dict[str, list[Run]], out: str | Path) -> list[Path]:
+    """The four figures of the module docstring into ``out``; their paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    colours = {algo: f"C{i}" for i, algo in enumerate(sorted(runs))}
+    colours = {variant: f"C{i}" for i, variant in enumerate(groups)}
     written = []
 
+    def save(fig: Any, name: str) -> None:
+        fig.tight_layout()
+        fig.savefig(out / name, dpi=120)
+        plt.close(fig)
+        written.append(out / name)
+
     fig, ax = plt.subplots(figsize=(6, 4))
-    for algo, group in sorted(runs.items()):
-        for records in group:
-            evals = [r for r in records if r.get("eval_success_rate") is not None]
-            labels = [r["labels_offline"] + r["labels_online"] for r in evals]
+    for variant, runs in groups.items():
+        for run in runs:
+            evals = [r for r in run.records if r.get("eval_success_rate") is not None]
             ax.plot(
-                labels,
+                [r["labels_offline"] + r["labels_online"] for r in evals],
                 [r["eval_success_rate"] for r in evals],
                 "o-",
-                color=colours[algo],
+                color=colours[variant],
                 alpha=0.8,
-                label=algo if records is group[0] else None,
+                label=variant if run is runs[0] else None,
             )
     ax.set(xlabel="expert labels (offline + online)", ylabel="success rate", ylim=(-0.02, 1.02))
     ax.set_title("Success rate against expert labels")
     ax.legend()
-    written.append(_save(fig, out / "success_vs_labels.png"))
+    save(fig, "success_vs_labels.png")
 
     fig, ax = plt.subplots(figsize=(6, 4))
     stages = ("offline", "online", "overall")
-    width = 0.8 / len(runs)
-    for i, (algo, group) in enumerate(sorted(runs.items())):
-        means = [np.mean([_mbt(records, stage) for records in group]) * 1e3 for stage in stages]
-        ax.bar(np.arange(3) + i * width, means, width, color=colours[algo], label=algo)
-    ax.set_xticks(np.arange(3) + width * (len(runs) - 1) / 2, stages)
+    width = 0.8 / len(groups)
+    for i, (variant, runs) in enumerate(groups.items()):
+        means = [
+            1e3 * float(np.mean([_mbt(run.records, stage) or np.nan for run in runs]))
+            for stage in stages
+        ]
+        ax.bar(np.arange(3) + i * width, means, width, color=colours[variant], label=variant)
+    ax.set_xticks(np.arange(3) + width * (len(groups) - 1) / 2, stages)
     ax.set(ylabel="mean batch training time (ms)")
     ax.set_title("Batch training time per stage")
     ax.legend()
-    written.append(_save(fig, out / "batch_time.png"))
+    save(fig, "batch_time.png")
 
     for name, key, ylabel in (("loss.png", "loss", "training loss"), ("rank.png", "rank", "rank")):
         fig, ax = plt.subplots(figsize=(6, 4))
-        for algo, group in sorted(runs.items()):
-            for records in group:
-                values = [r[key] for r in records]
+        for variant, runs in groups.items():
+            for run in runs:
                 ax.plot(
-                    _step_axis(records),
-                    values,
-                    color=colours[algo],
+                    np.arange(1, len(run.records) + 1),
+                    [r[key] for r in run.records],
+                    color=colours[variant],
                     alpha=0.8,
-                    label=algo if records is group[0] else None,
+                    label=variant if run is runs[0] else None,
                 )
-            offline = sum(r["stage"] == "offline" for r in group[0])
+            offline = sum(r["stage"] == "offline" for r in runs[0].records)
             ax.axvline(offline + 0.5, color="grey", lw=0.5)
         ax.set(xlabel="offline epochs, then online iterations", ylabel=ylabel)
         if key == "loss":
             ax.set_yscale("log")
         ax.set_title(f"{ylabel.capitalize()} over the run (line: offline to online)")
         ax.legend()
-        written.append(_save(fig, out / name))
-    table = comparison_table(runs)
-    (out / "comparison.md").write_text(table + "\n")
-    print(table)
+        save(fig, name)
     return written
 
 
-def _final(records: list[dict[str, Any]]) -> dict[str, Any]:
-    evals = [r for r in records if r.get("eval_success_rate") is not None]
-    last = records[-1]
-    return {
-        "success": evals[-1]["eval_success_rate"] if evals else float("nan"),
-        "labels": last["labels_offline"] + last["labels_online"],
-        "labels_online": last["labels_online"],
-        "ct": last["ct_s"],
-        "mbt_offline": _mbt(records, "offline"),
-        "mbt_online": _mbt(records, "online"),
-        "mbt_overall": _mbt(records, "overall"),
-    }
-
-
-def comparison_table(runs: dict[str, list[list[dict[str, Any]]]]) -> str:
-    """Markdown: one row per algorithm, mean +- std over its runs."""
-    finals = {algo: [_final(r) for r in group] for algo, group in sorted(runs.items())}
-    means = {
-        algo: {k: float(np.mean([f[k] for f in rows])) for k in rows[0]}
-        for algo, rows in finals.items()
-    }
-
-    def cell(algo: str, key: str, scale: float = 1.0, spec: str = ".2f") -> str:
-        values = np.array([f[key] for f in finals[algo]]) * scale
-        return f"{values.mean():{spec}} +- {values.std():{spec}}"
-
-    def ratio(algo: str, key: str, base: str) -> str:
-        return "-" if base not in means else f"{means[algo][key] / means[base][key]:.3f}"
-
-    lines = [
-        "| algorithm | runs | final success | expert labels (online) | labels / bc "
-        "| CT (s) | CT / hg-dagger | MBT offline (ms) | MBT online (ms) | MBT overall (ms) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for algo in finals:
-        lines.append(
-            f"| {algo} | {len(finals[algo])} | {cell(algo, 'success')} "
-            f"| {cell(algo, 'labels', spec='.0f')} ({cell(algo, 'labels_online', spec='.0f')}) "
-            f"| {ratio(algo, 'labels', 'bc')} | {cell(algo, 'ct', spec='.0f')} "
-            f"| {ratio(algo, 'ct', 'hg-dagger')} | {cell(algo, 'mbt_offline', 1e3, '.1f')} "
-            f"| {cell(algo, 'mbt_online', 1e3, '.1f')} | {cell(algo, 'mbt_overall', 1e3, '.1f')} |"
-        )
-    return "\n".join(lines)
-
-
-def _mbt(records: list[dict[str, Any]], stage: str) -> float:
-    rows = [r for r in records if stage == "overall" or r["stage"] == stage]
-    batches = sum(r["batches"] for r in rows)
-    return sum(r["batch_time_sum_s"] for r in rows) / batches if batches else float("nan")
-
-
-def _save(fig: Any, path: Path) -> Path:
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+def main(args: Args) -> list[Path]:
+    groups = group_runs(args.run_dirs)
+    written = write_plots(groups, args.out)
+    table = comparison_table(groups)
+    (Path(args.out) / "comparison.md").write_text(table + "\n")
+    print(table)
+    return [*written, Path(args.out) / "comparison.md"]
 
 
 if __name__ == "__main__":

@@ -21,12 +21,19 @@ README's DRIFT-DAgger section has the measured numbers behind the defaults of th
 ``reference`` (optional, e.g. the current measured pose in the action's layout) turns both
 tests into tests on the two proposed *motions* ``action - reference``: the similarity then
 compares directions of motion, as the paper's delta-action tasks did.
+
+The paper's rule for the threshold (:func:`paper_cos_threshold`): the mean cosine similarity
+between consecutive actions of the expert's demonstrations, in normalised action units. An
+expert's own action changes by that much from one step to the next, so a learner action that
+differs from the expert's by more than that is taken as disagreement.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
+from collections.abc import Callable, Iterable
 
 import numpy as np
 
@@ -114,3 +121,32 @@ class ExpertGate:
         by_cosine = self.cos_threshold is not None and cosine < self.cos_threshold
         by_distance = self.distance_threshold is not None and distance > self.distance_threshold
         return GateDecision(by_cosine or by_distance, cosine, distance, by_cosine, by_distance)
+
+
+def paper_cos_threshold(
+    episodes: Iterable[np.ndarray],
+    normalise: Callable[[np.ndarray], np.ndarray] | None = None,
+    eps: float = 1e-8,
+) -> float:
+    """The paper's gate threshold: the mean cosine similarity between consecutive actions of
+    the expert's demonstrations.
+
+    ``episodes``: one ``(T, action_dim)`` array of expert actions per demonstration.
+    ``normalise`` maps one action to the gate's normalised units (e.g. the loop's
+    ``ActionScale(env.action_space)``; None: the actions already are). The mean is taken over
+    every consecutive pair ``(a_t, a_{t+1})`` of every episode, pooled (long episodes weigh
+    more), with the same epsilon as the gate's similarity.
+    """
+    values: list[float] = []
+    for index, actions in enumerate(episodes):
+        array = np.asarray(actions, dtype=np.float64)
+        if array.ndim != 2:
+            raise ValueError(
+                f"paper_cos_threshold: episode {index} must be (T, action_dim), got {array.shape}"
+            )
+        if normalise is not None:
+            array = np.stack([np.asarray(normalise(a), dtype=np.float64) for a in array])
+        values += [cosine_similarity(a, b, eps) for a, b in itertools.pairwise(array)]
+    if not values:
+        raise ValueError("paper_cos_threshold: no episode with two or more actions")
+    return float(np.mean(values))

@@ -4,8 +4,18 @@ training-time clock, and the summary of a finished run.
 Every line has ``stage`` ("offline" or "online"), ``epoch`` or ``iteration``, the batch times,
 loss, rank and trainable parameters of that stage unit, and the running totals: cumulative
 training time (``ct_s``), expert labels (``labels_offline``, ``labels_online``), online
-rollouts, interventions. Lines with an evaluation carry ``eval_success_rate``,
-``eval_duration_mean`` and ``eval_duration_std`` (and the per-seed outcomes).
+rollouts, interventions. Lines with an evaluation carry ``eval_success_rate``, the split and
+seeds (``eval_split``, ``eval_seeds``), the per-seed outcomes (``eval_successes``,
+``eval_durations``) and the task duration (the paper's MSD, mean and standard deviation) two
+ways, named apart:
+
+- ``eval_duration_all_mean`` / ``_std``: over every episode, a failed episode counted at the
+  step cap it ran to;
+- ``eval_duration_success_mean`` / ``_std``: over the successful episodes only (None when
+  none succeeded).
+
+Standard deviations here and in the tables are sample standard deviations (``ddof=1``; None
+for fewer than two values).
 
 The file is appended line by line (flushed and fsynced); a resumed run first cuts it back to
 the number of lines its checkpoint counted (:meth:`MetricsLog.truncate`), so a run killed
@@ -14,11 +24,12 @@ between writing a line and checkpointing never repeats that line.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -114,8 +125,49 @@ class TrainClock:
         return times
 
 
-def _mean(values: list[float]) -> float | None:
-    return float(np.mean(values)) if values else None
+@dataclasses.dataclass(frozen=True)
+class DurationStats:
+    """Mean and sample standard deviation of some episodes' durations (steps)."""
+
+    episodes: int
+    mean: float | None  # None: no episode
+    std: float | None  # None: fewer than two episodes
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskDurations:
+    """The paper's MSD two ways: over every episode and over the successful ones."""
+
+    all: DurationStats  # failed episodes counted at the step cap they ran to
+    success: DurationStats
+
+
+def _stats(values: Sequence[float]) -> DurationStats:
+    array = np.asarray(values, dtype=np.float64)
+    mean = float(array.mean()) if array.size else None
+    std = float(array.std(ddof=1)) if array.size > 1 else None
+    return DurationStats(int(array.size), mean, std)
+
+
+def task_durations(durations: Sequence[int], successes: Sequence[bool]) -> TaskDurations:
+    """MSD over all episodes and over the successful ones, from per-episode outcomes."""
+    if len(durations) != len(successes):
+        raise ValueError(
+            f"task_durations: {len(durations)} durations but {len(successes)} success flags"
+        )
+    kept = [d for d, ok in zip(durations, successes, strict=True) if ok]
+    return TaskDurations(all=_stats(durations), success=_stats(kept))
+
+
+def duration_fields(durations: Sequence[int], successes: Sequence[bool], prefix: str) -> dict:
+    """``{prefix}duration_all_mean`` etc.: the four MSD numbers under their record names."""
+    msd = task_durations(durations, successes)
+    return {
+        f"{prefix}duration_all_mean": msd.all.mean,
+        f"{prefix}duration_all_std": msd.all.std,
+        f"{prefix}duration_success_mean": msd.success.mean,
+        f"{prefix}duration_success_std": msd.success.std,
+    }
 
 
 def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
@@ -139,9 +191,12 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
     summary = {
         "algo": last.get("algo"),
         "final_success_rate": final.get("eval_success_rate"),
-        "final_duration_mean": final.get("eval_duration_mean"),
-        "final_duration_std": final.get("eval_duration_std"),
+        **duration_fields(
+            final.get("eval_durations", []), final.get("eval_successes", []), "final_"
+        ),
         "final_eval_episodes": len(final.get("eval_successes", [])) or None,
+        "eval_split": final.get("eval_split"),
+        "eval_seeds": final.get("eval_seeds"),
         "labels_offline": last["labels_offline"],
         "labels_online": last["labels_online"],
         "labels_total": last["labels_offline"] + last["labels_online"],

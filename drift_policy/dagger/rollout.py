@@ -1,5 +1,5 @@
-"""Rollouts for DAgger: the expert alone, the learner gated by the expert, the learner alone,
-and batched evaluation on fixed seeds through a Gymnasium vector env.
+"""Online rollouts for DAgger, one mode per function: the expert alone, the learner gated by
+the expert, the learner alone.
 
 The learner is an *actor*: a callable that maps a batch of observation histories
 ``{key: (B, obs_horizon, ...)}`` to a batch of action chunks ``(B, n, action_dim)``, executed
@@ -18,13 +18,14 @@ observation history for the windows that follow them (their actions are never ta
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from typing import Any, Literal, Protocol
 
 import gymnasium as gym
 import numpy as np
 
-from drift_policy.dagger.gate import ExpertGate
+from drift_policy.dagger.gate import ExpertGate, GateDecision
+from drift_policy.dagger.history import ObservationHistory, batch_of_one, flatten_observation
 from drift_policy.dagger.store import RolloutEpisode
 
 Mode = Literal["expert", "gated", "learner"]
@@ -36,18 +37,6 @@ class Expert(Protocol):
     def reset(self) -> None: ...
 
     def act(self) -> np.ndarray: ...
-
-
-def flatten_observation(obs: Mapping[str, Any], prefix: str = "") -> dict[str, np.ndarray]:
-    """Nested observation dicts to flat ``"a/b"`` keys (the names episode stores use)."""
-    flat: dict[str, np.ndarray] = {}
-    for key, value in obs.items():
-        name = f"{prefix}{key}"
-        if isinstance(value, Mapping):
-            flat.update(flatten_observation(value, prefix=name + "/"))
-        else:
-            flat[name] = np.asarray(value)
-    return flat
 
 
 class ActionScale:
@@ -68,25 +57,6 @@ class ActionScale:
 
 
 @dataclasses.dataclass
-class History:
-    """The last ``horizon`` observations of each key (the first one repeated at the start)."""
-
-    horizon: int
-    frames: dict[str, list[np.ndarray]] = dataclasses.field(default_factory=dict)
-
-    def reset(self, obs: Mapping[str, np.ndarray]) -> None:
-        self.frames = {k: [np.asarray(v)] * self.horizon for k, v in obs.items()}
-
-    def push(self, obs: Mapping[str, np.ndarray]) -> None:
-        for k, v in obs.items():
-            self.frames[k] = [*self.frames[k][1:], np.asarray(v)]
-
-    def batch(self, names: Mapping[str, str]) -> dict[str, np.ndarray]:
-        """``{policy key: (1, horizon, ...)}`` for the stored names in ``names``."""
-        return {key: np.stack(self.frames[name])[None] for key, name in names.items()}
-
-
-@dataclasses.dataclass
 class RolloutConfig:
     """How online rollouts are run and recorded."""
 
@@ -100,6 +70,148 @@ class RolloutConfig:
     def __post_init__(self) -> None:
         if self.takeover_steps < 1:
             raise ValueError(f"takeover_steps must be >= 1, got {self.takeover_steps!r}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ValueError(f"max_steps must be None or >= 1, got {self.max_steps!r}")
+
+
+class _Recorder:
+    """Steps one env from its reset and keeps every step: observation ``t``, the action
+    executed at ``t``, the reward that followed and whether the action was the expert's."""
+
+    def __init__(
+        self,
+        env: gym.Env,
+        seed: int,
+        config: RolloutConfig,
+        expert: Expert | None,
+        on_step: Callable[[gym.Env], None] | None,
+    ) -> None:
+        self.env, self.config, self.on_step = env, config, on_step
+        obs, self.info = env.reset(seed=seed)
+        if expert is not None:
+            expert.reset()
+        self.obs = flatten_observation(obs)
+        self.history = ObservationHistory(config.obs_horizon)
+        self.history.reset(batch_of_one(self.obs))
+        self.steps: list[tuple[dict[str, np.ndarray], np.ndarray, float, bool]] = []
+        self.terminated = self.truncated = False
+        if on_step is not None:
+            on_step(env)
+
+    @property
+    def done(self) -> bool:
+        limit = self.config.max_steps
+        return self.terminated or self.truncated or (limit is not None and len(self.steps) >= limit)
+
+    def plan(self, actor: Actor) -> list[np.ndarray]:
+        """The actor's next chunk for the current history, one action per step."""
+        return list(np.asarray(actor(self.history.batch(self.config.obs_names)))[0])
+
+    def step(self, action: np.ndarray, label: bool) -> None:
+        action = np.asarray(action, dtype=np.float32)
+        obs, reward, terminated, truncated, self.info = self.env.step(action)
+        self.steps.append((self.obs, action, float(reward), label))
+        self.terminated, self.truncated = bool(terminated), bool(truncated)
+        self.obs = flatten_observation(obs)
+        self.history.push(batch_of_one(self.obs))
+        if self.on_step is not None:
+            self.on_step(self.env)
+
+    def episode(self, seed: int, mode: str, gate: dict[str, Any]) -> RolloutEpisode:
+        keys = self.steps[0][0].keys()
+        return RolloutEpisode(
+            observations={k: np.stack([s[0][k] for s in self.steps]) for k in keys},
+            actions=np.stack([s[1] for s in self.steps]),
+            rewards=np.array([s[2] for s in self.steps], dtype=np.float64),
+            is_expert_label=np.array([s[3] for s in self.steps], dtype=bool),
+            success=bool(self.info.get("is_success", False)),
+            attrs={
+                "seed": int(seed),
+                "mode": mode,
+                "terminated": self.terminated,
+                "truncated": self.truncated,
+                **gate,
+            },
+        )
+
+
+@dataclasses.dataclass
+class GateStats:
+    """What the gate saw during one rollout."""
+
+    interventions: int = 0
+    checks: int = 0
+    by_cosine: int = 0
+    by_distance: int = 0
+    cosines: list[float] = dataclasses.field(default_factory=list)
+    distances: list[float] = dataclasses.field(default_factory=list)
+
+    def add(self, decision: GateDecision) -> None:
+        self.checks += 1
+        self.cosines.append(decision.cosine)
+        self.distances.append(decision.distance)
+        if decision.fire:
+            self.interventions += 1
+            self.by_cosine += decision.by_cosine
+            self.by_distance += decision.by_distance
+
+    def attrs(self) -> dict[str, Any]:
+        cosines, distances = self.cosines, self.distances
+        return {
+            "interventions": self.interventions,
+            "gate_checks": self.checks,
+            "fired_by_cosine": self.by_cosine,
+            "fired_by_distance": self.by_distance,
+            "cosine_min": float(min(cosines)) if cosines else None,
+            "cosine_mean": float(np.mean(cosines)) if cosines else None,
+            "distance_mean": float(np.mean(distances)) if distances else None,
+        }
+
+
+def _expert_drives(run: _Recorder, expert: Expert) -> None:
+    """Every step is the expert's (BC's rollouts, demonstrations)."""
+    while not run.done:
+        run.step(expert.act(), label=True)
+
+
+def _learner_drives(run: _Recorder, actor: Actor) -> None:
+    """Every step is the learner's, chunk after chunk (evaluation videos)."""
+    while not run.done:
+        for action in run.plan(actor):
+            run.step(action, label=False)
+            if run.done:
+                break
+
+
+def _gated(run: _Recorder, actor: Actor, expert: Expert, scale: ActionScale) -> GateStats:
+    """The learner drives; at each of its steps the gate compares its action with the
+    expert's proposal, and when it fires the expert takes over for ``takeover_steps``."""
+    config, stats = run.config, GateStats()
+    gate = config.gate
+    assert gate is not None
+    while not run.done:
+        for action in run.plan(actor):
+            proposal = np.asarray(expert.act())
+            reference = None if config.gate_reference is None else run.obs[config.gate_reference]
+            decision = gate(scale(action), scale(proposal), reference)
+            stats.add(decision)
+            if decision.fire:
+                _take_over(run, expert, proposal, config.takeover_steps)
+                break  # control returns to the learner: re-plan from what it sees now
+            run.step(action, label=False)
+            if run.done:
+                break
+    return stats
+
+
+def _take_over(run: _Recorder, expert: Expert, first: np.ndarray, steps: int) -> None:
+    """The expert acts for ``steps`` steps, starting with the proposal the gate rejected the
+    learner's action for (or fewer, if the episode ends first)."""
+    run.step(first, label=True)
+    for _ in range(steps - 1):
+        if run.done:
+            return
+        run.step(expert.act(), label=True)
 
 
 def run_rollout(
@@ -124,146 +236,12 @@ def run_rollout(
     if mode == "gated" and config.gate is None:
         raise ValueError("run_rollout: mode 'gated' needs config.gate")
     scale = ActionScale(env.action_space)
-    obs, info = env.reset(seed=seed)
-    if expert is not None:
-        expert.reset()
-    flat = flatten_observation(obs)
-    history = History(config.obs_horizon)
-    history.reset(flat)
-    if on_step is not None:
-        on_step(env)
-    steps: list[tuple[dict[str, np.ndarray], np.ndarray, float, bool]] = []
-    chunk: list[np.ndarray] = []
-    takeover_left = 0
-    interventions = gate_checks = by_cosine = by_distance = 0
-    cosines: list[float] = []
-    distances: list[float] = []
-    terminated = truncated = False
-    limit = config.max_steps
-    while not (terminated or truncated) and (limit is None or len(steps) < limit):
-        label = False
-        if mode == "expert":
-            action, label = np.asarray(expert.act()), True  # type: ignore[union-attr]
-        elif takeover_left > 0:
-            action, label = np.asarray(expert.act()), True  # type: ignore[union-attr]
-            takeover_left -= 1
-        else:
-            if not chunk:
-                planned = np.asarray(actor(history.batch(config.obs_names)))  # type: ignore[misc]
-                chunk = list(planned[0])
-            action = chunk.pop(0)
-            if mode == "gated":
-                proposal = np.asarray(expert.act())  # type: ignore[union-attr]
-                reference = None if config.gate_reference is None else flat[config.gate_reference]
-                decision = config.gate(  # type: ignore[misc]
-                    scale(action), scale(proposal), None if reference is None else reference
-                )
-                gate_checks += 1
-                cosines.append(decision.cosine)
-                distances.append(decision.distance)
-                if decision.fire:
-                    interventions += 1
-                    by_cosine += decision.by_cosine
-                    by_distance += decision.by_distance
-                    action, label = proposal, True
-                    takeover_left = config.takeover_steps - 1
-                    chunk = []
-        if takeover_left == 0 and label and mode == "gated":
-            chunk = []  # control returns to the learner: re-plan from what it sees now
-        action = np.asarray(action, dtype=np.float32)
-        obs, reward, terminated, truncated, info = env.step(action)
-        steps.append((flat, action, float(reward), bool(label)))
-        flat = flatten_observation(obs)
-        history.push(flat)
-        if on_step is not None:
-            on_step(env)
-    keys = steps[0][0].keys()
-    return RolloutEpisode(
-        observations={k: np.stack([s[0][k] for s in steps]) for k in keys},
-        actions=np.stack([s[1] for s in steps]),
-        rewards=np.array([s[2] for s in steps], dtype=np.float64),
-        is_expert_label=np.array([s[3] for s in steps], dtype=bool),
-        success=bool(info.get("is_success", False)),
-        attrs={
-            "seed": int(seed),
-            "mode": mode,
-            "terminated": bool(terminated),
-            "truncated": bool(truncated),
-            "interventions": interventions,
-            "gate_checks": gate_checks,
-            "fired_by_cosine": by_cosine,
-            "fired_by_distance": by_distance,
-            "cosine_min": float(min(cosines)) if cosines else None,
-            "cosine_mean": float(np.mean(cosines)) if cosines else None,
-            "distance_mean": float(np.mean(distances)) if distances else None,
-        },
-    )
-
-
-@dataclasses.dataclass(frozen=True)
-class EvalResult:
-    """Success and duration of each evaluation episode, in seed order."""
-
-    seeds: tuple[int, ...]
-    successes: tuple[bool, ...]
-    durations: tuple[int, ...]
-
-    @property
-    def success_rate(self) -> float:
-        return float(np.mean(self.successes)) if self.successes else 0.0
-
-    @property
-    def duration_mean(self) -> float:
-        return float(np.mean(self.durations)) if self.durations else 0.0
-
-    @property
-    def duration_std(self) -> float:
-        return float(np.std(self.durations)) if self.durations else 0.0
-
-
-def evaluate(
-    envs: gym.vector.VectorEnv,
-    actor: Actor,
-    seeds: Sequence[int],
-    obs_names: Mapping[str, str],
-    obs_horizon: int,
-) -> EvalResult:
-    """The learner alone on every seed of ``seeds``, ``envs.num_envs`` episodes at a time.
-
-    Each wave resets the vector env with one seed per sub-env, plans all running episodes'
-    chunks in one batched call to ``actor`` and steps until every sub-env has ended once
-    (what a sub-env does after its end is ignored). Episode durations are steps until the end.
-    """
-    n = envs.num_envs
-    successes: list[bool] = []
-    durations: list[int] = []
-    for start in range(0, len(seeds), n):
-        wave = [int(s) for s in seeds[start : start + n]]
-        wave_seeds = wave + [wave[-1]] * (n - len(wave))  # spare sub-envs repeat a seed
-        obs, _ = envs.reset(seed=wave_seeds)
-        flat = flatten_observation(obs)
-        frames = {k: [v] * obs_horizon for k, v in flat.items()}
-        done = np.zeros(n, dtype=bool)
-        done[len(wave) :] = True
-        success = np.zeros(n, dtype=bool)
-        length = np.zeros(n, dtype=np.int64)
-        while not done.all():
-            batch = {key: np.stack(frames[name], axis=1) for key, name in obs_names.items()}
-            chunk = np.asarray(actor(batch))
-            for j in range(chunk.shape[1]):
-                obs, _, terminated, truncated, info = envs.step(chunk[:, j].astype(np.float32))
-                flat = flatten_observation(obs)
-                for k, v in flat.items():
-                    frames[k] = [*frames[k][1:], v]
-                running = ~done
-                length[running] += 1
-                ended = running & (np.asarray(terminated) | np.asarray(truncated))
-                if ended.any():
-                    flags = np.asarray(info.get("is_success", np.zeros(n, dtype=bool)))
-                    success[ended] = flags[ended].astype(bool)
-                    done |= ended
-                if done.all():
-                    break
-        successes += success[: len(wave)].tolist()
-        durations += length[: len(wave)].tolist()
-    return EvalResult(tuple(int(s) for s in seeds), tuple(successes), tuple(durations))
+    run = _Recorder(env, seed, config, expert, on_step)
+    stats = GateStats()
+    if mode == "expert":
+        _expert_drives(run, expert)  # type: ignore[arg-type]
+    elif mode == "learner":
+        _learner_drives(run, actor)  # type: ignore[arg-type]
+    else:
+        stats = _gated(run, actor, expert, scale)  # type: ignore[arg-type]
+    return run.episode(seed, mode, stats.attrs())

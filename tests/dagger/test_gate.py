@@ -100,3 +100,31 @@ def test_the_dagger_package_does_not_import_drift_envs():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def _turning(theta: float, steps: int, centre: float = 0.0) -> np.ndarray:
+    """Actions that turn by ``theta`` each step around ``centre`` (consecutive cosine
+    ``cos(theta)`` once ``centre`` is taken away)."""
+    t = np.arange(steps)[:, None]
+    return centre + np.concatenate([np.cos(theta * t), np.sin(theta * t)], axis=1)
+
+
+def test_paper_cos_threshold_is_the_mean_consecutive_cosine():
+    from drift_policy.dagger import ActionScale, paper_cos_threshold
+
+    episodes = [_turning(0.1, 11), _turning(0.5, 31)]
+    # Pooled over the 10 + 30 consecutive pairs.
+    expected = (10 * math.cos(0.1) + 30 * math.cos(0.5)) / 40
+    assert paper_cos_threshold(episodes) == pytest.approx(expected, rel=1e-12)
+    # In a Box [0, 2] the same motions sit around 1: normalised to [-1, 1] first, they give
+    # the same answer; without normalising, the offset makes them look nearly parallel.
+    import gymnasium as gym
+
+    space = gym.spaces.Box(0.0, 2.0, (2,))
+    shifted = [_turning(0.1, 11, 1.0), _turning(0.5, 31, 1.0)]
+    assert paper_cos_threshold(shifted, ActionScale(space)) == pytest.approx(expected, rel=1e-12)
+    assert paper_cos_threshold(shifted) > expected + 0.05
+    with pytest.raises(ValueError, match="two or more"):
+        paper_cos_threshold([np.zeros((1, 2))])
+    with pytest.raises(ValueError, match=r"\(T, action_dim\)"):
+        paper_cos_threshold([np.zeros(5)])

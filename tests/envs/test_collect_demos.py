@@ -1,12 +1,16 @@
-"""examples/collect_demos.py: expert demonstrations into a dataset, failed ones handled as told."""
+"""examples/collect_demos.py: expert demonstrations into a dataset, failed ones handled as told,
+a progress bar whose postfix is up to date, the shared collection function."""
 
 from __future__ import annotations
 
+import re
+
+import gymnasium as gym
 import imageio.v2 as imageio
 import numpy as np
 
 from drift_envs.data import EpisodeDataset
-from tests.envs.helpers import load_example
+from tests.dagger.helpers import load_example
 
 
 def test_collects_successful_demonstrations_with_a_video(tmp_path, capsys):
@@ -52,3 +56,26 @@ def test_failed_episodes_are_kept_when_told_and_labels_are_the_experts(tmp_path)
     steps = np.abs(np.diff(actions[:, :3], axis=0))
     print(f"label steps: median {np.median(steps):.4f}, max {steps.max():.4f}")
     assert np.median(steps) < 0.02
+
+
+def test_the_progress_bar_shows_each_episode_with_its_own_attempt_count(tmp_path, capsys):
+    collect = load_example("collect_demos")
+    env = gym.make("DriftMVS-PickPlace-v0", obs_type="state", max_episode_steps=140)
+    dataset = EpisodeDataset.create(tmp_path / "d.zarr", env_id="DriftMVS-PickPlace-v0")
+    # Cut at 140 steps the expert fails on some seeds (0, 1, 4 take 141-145 steps): the
+    # attempts run ahead of the stored count.
+    result = collect.collect(env, dataset, 3, keep_failed=False, max_attempts=12)
+    env.close()
+    assert result.stored == len(dataset) == 3 and result.attempts > 3
+    frames = re.split(r"[\r\n]", capsys.readouterr().err)
+    shown = [
+        (int(m.group(1)), int(m.group(2)))
+        for f in frames
+        if (m := re.search(r" (\d+)/3 .*attempts=(\d+)", f))
+    ]
+    assert shown, frames
+    # Each rendering shows the stored count with the attempts that produced it: never a
+    # count from this episode beside the attempts of the one before.
+    kept = {e.attrs["attempt"] for e in dataset}
+    assert shown[-1] == (3, result.attempts)
+    assert all(n == sum(k in kept for k in range(a)) for n, a in shown), shown

@@ -92,6 +92,8 @@ def test_scheduler_sets_model_rank_and_keeps_optimizer_and_lr_scheduler():
     lr_sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=50)
     schedule = RankSchedule("sigmoid", 64, 8, 6, tau=1.0)
     scheduler = dp.RankScheduler(model, schedule, optimizer=opt)
+    assert scheduler.start() == schedule.rank_at(0) == 61
+    assert max(r for r, _ in dp.ranks(model).values()) == 61
     seen = []
     for epoch in range(1, 9):
         for _ in range(2):
@@ -111,6 +113,27 @@ def test_scheduler_sets_model_rank_and_keeps_optimizer_and_lr_scheduler():
     resumed = dp.RankScheduler(dp.modulate(make_unet()), schedule)
     resumed.load_state_dict(scheduler.state_dict())
     assert resumed.epoch == 8 and resumed.rank == 8
+    assert resumed.step() == 8  # loaded: no start() needed
+
+
+def test_construction_leaves_model_and_optimizer_alone_until_start():
+    model = dp.modulate(make_unet())
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    params = [id(p) for p in opt.param_groups[0]["params"]]
+    schedule = RankSchedule("linear", 64, 8, 4)
+    scheduler = dp.RankScheduler(model, RankSchedule("sigmoid", 64, 8, 6, tau=1.0), optimizer=opt)
+    assert scheduler.rank == 61 and not scheduler.started
+    assert model.state_dict().keys() == before.keys()
+    assert all(torch.equal(model.state_dict()[k], v) for k, v in before.items())
+    assert [id(p) for p in opt.param_groups[0]["params"]] == params
+    with pytest.raises(dp.ScheduleError, match=r"call scheduler.start\(\)"):
+        scheduler.step()
+    assert scheduler.epoch == 0  # the refused step changed nothing
+    # A resumed run: a second scheduler over a model whose state was loaded is not started.
+    started = dp.RankScheduler(model, schedule, optimizer=opt)
+    assert started.start() == 64 and started.step() == 50
+    assert max(r for r, _ in dp.ranks(model).values()) == 50
 
 
 def test_scheduler_rejects_r_max_above_the_model():
@@ -125,6 +148,7 @@ def test_scheduler_with_lora_merges_and_reinjects():
     scheduler = dp.RankScheduler(
         model, RankSchedule("linear", 32, 4, 2), optimizer=opt, method="lora"
     )
+    assert scheduler.start() == 32
     inputs = unet_inputs()
     with torch.no_grad():
         y = model(*inputs)

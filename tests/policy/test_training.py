@@ -51,6 +51,7 @@ def test_training_through_a_schedule_and_the_scheduler_ends_at_r_min():
     sample, t, cond, noise = _denoising_batch()
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
     scheduler = dp.RankScheduler(model, dp.RankSchedule("cosine", 128, 8, 4), optimizer=opt)
+    scheduler.start()
     first = None
     for _ in range(5):
         for _ in range(4):

@@ -1,0 +1,96 @@
+"""Evaluation of the learner alone on fixed seeds, batched through a Gymnasium vector env."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping, Sequence
+
+import gymnasium as gym
+import numpy as np
+
+from drift_policy.dagger.history import ObservationHistory, flatten_observation
+from drift_policy.dagger.metrics import DurationStats, task_durations
+from drift_policy.dagger.rollout import Actor
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalResult:
+    """Success and duration (steps until the episode ended) of each evaluation episode, in
+    seed order; a failed episode runs to the step cap, so its duration is the cap."""
+
+    seeds: tuple[int, ...]
+    successes: tuple[bool, ...]
+    durations: tuple[int, ...]
+
+    @property
+    def success_rate(self) -> float:
+        return float(np.mean(self.successes)) if self.successes else 0.0
+
+    @property
+    def duration_all(self) -> DurationStats:
+        """Task duration over every episode (failures counted at the step cap)."""
+        return task_durations(self.durations, self.successes).all
+
+    @property
+    def duration_success(self) -> DurationStats:
+        """Task duration over the successful episodes only."""
+        return task_durations(self.durations, self.successes).success
+
+
+def _wave(
+    envs: gym.vector.VectorEnv,
+    actor: Actor,
+    wave: list[int],
+    obs_names: Mapping[str, str],
+    obs_horizon: int,
+) -> tuple[list[bool], list[int]]:
+    """One reset of the vector env with a seed per sub-env, stepped until each of the first
+    ``len(wave)`` sub-envs has ended once. Spare sub-envs (a last wave that does not fill the
+    vector env) repeat the last seed and are ignored."""
+    n = envs.num_envs
+    obs, _ = envs.reset(seed=wave + [wave[-1]] * (n - len(wave)))
+    history = ObservationHistory(obs_horizon)
+    history.reset(flatten_observation(obs))
+    done = np.zeros(n, dtype=bool)
+    done[len(wave) :] = True
+    success = np.zeros(n, dtype=bool)
+    length = np.zeros(n, dtype=np.int64)
+    while not done.all():
+        chunk = np.asarray(actor(history.batch(obs_names)))
+        for j in range(chunk.shape[1]):
+            obs, _, terminated, truncated, info = envs.step(chunk[:, j].astype(np.float32))
+            history.push(flatten_observation(obs))
+            running = ~done
+            length[running] += 1
+            ended = running & (np.asarray(terminated) | np.asarray(truncated))
+            if ended.any():
+                flags = np.asarray(info.get("is_success", np.zeros(n, dtype=bool)))
+                success[ended] = flags[ended].astype(bool)
+                done |= ended
+            if done.all():
+                break
+    return success[: len(wave)].tolist(), length[: len(wave)].tolist()
+
+
+def evaluate(
+    envs: gym.vector.VectorEnv,
+    actor: Actor,
+    seeds: Sequence[int],
+    obs_names: Mapping[str, str],
+    obs_horizon: int,
+) -> EvalResult:
+    """The learner alone on every seed of ``seeds``, ``envs.num_envs`` episodes at a time.
+
+    Each wave resets the vector env with one seed per sub-env, plans all running episodes'
+    chunks in one batched call to ``actor`` and steps until every sub-env has ended once
+    (what a sub-env does after its end is ignored).
+    """
+    successes: list[bool] = []
+    durations: list[int] = []
+    n = envs.num_envs
+    for start in range(0, len(seeds), n):
+        wave = [int(s) for s in seeds[start : start + n]]
+        wave_successes, wave_durations = _wave(envs, actor, wave, obs_names, obs_horizon)
+        successes += wave_successes
+        durations += wave_durations
+    return EvalResult(tuple(int(s) for s in seeds), tuple(successes), tuple(durations))

@@ -1,0 +1,87 @@
+"""DaggerConfig checks every field at construction and names the field in its error."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import pytest
+
+from drift_policy.dagger import DaggerConfig, ExpertGate
+
+NAN, INF = math.nan, math.inf
+
+BAD = {
+    "algo": ["dagger", 3, None],
+    "offline_epochs": [0, -1, 1.5, True, "3"],
+    "online_iterations": [-1, 2.0, True, 1000],  # 1000: beyond the online seed band
+    "batch_size": [0, 2.5, False],
+    "lr": [0, -1e-3, NAN, INF, "0.1", True],
+    "online_epochs": [0, -1.0, NAN, INF],
+    "r_min": [0, 1.5, True, None],
+    "r_max": [0, 2.5, True],
+    "decay": ["step", None, "Sigmoid"],
+    "tau": [0, -0.5, NAN, INF, "0.5"],
+    "full_rank_margin": [-1, 0.5, None],
+    "lora_alpha": [0, -1.0, NAN, INF],
+    "gate": ["0.9", None, 0.9],
+    "takeover_steps": [0, -3, 2.0],
+    "gate_reference": [3, b"agent_pos"],
+    "eval_every": [-1, 1.5],
+    "eval_episodes": [0, 100_001, 2.0],
+    "eval_split": ["train", None, "Test"],
+    "eval_after_offline": [1, "yes", None],
+    "ema_power": [0, 1.5, -0.1, NAN, "0.75"],
+    "seed": [-1, 90, 1.0, None],  # 90: its online seeds would reach the validation band
+    "device": ["gpu", 3, None],
+    "fused_adam": ["yes", 1, None],
+}
+
+
+def test_every_field_has_bad_values_here():
+    assert set(BAD) == {f.name for f in dataclasses.fields(DaggerConfig)}
+
+
+@pytest.mark.parametrize(("name", "value"), [(n, v) for n, values in BAD.items() for v in values])
+def test_a_bad_value_is_refused_naming_the_field(name, value):
+    with pytest.raises(ValueError, match=name):
+        DaggerConfig(**{name: value})
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"r_min": 32, "r_max": 16}, "r_min=32 is above r_max=16"),
+        ({"decay": "sigmoid", "tau": None}, "the sigmoid decay needs tau"),
+        ({"decay": "exponential", "tau": None}, "the exponential decay needs tau"),
+    ],
+)
+def test_combinations_are_checked(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        DaggerConfig(**kwargs)
+
+
+def test_good_values_are_kept():
+    config = DaggerConfig(
+        algo="hg-dagger",
+        online_iterations=0,
+        r_max=64,
+        r_min=64,
+        decay="linear",
+        tau=None,
+        gate=ExpertGate(cos_threshold=None, distance_threshold=0.3),
+        gate_reference="agent_pos",
+        eval_every=0,
+        eval_split="validation",
+        ema_power=None,
+        seed=89,
+        online_epochs=0.5,
+        device="cuda:1",
+    )
+    assert config.algorithm.name == "hg-dagger" and config.eval_split == "validation"
+    assert config.to_dict()["gate"] == {
+        "cos_threshold": None,
+        "distance_threshold": 0.3,
+        "eps": 1e-8,
+    }
+    assert DaggerConfig(decay="none", tau=None).decay == "none"
