@@ -340,6 +340,8 @@ def resolve(args: Args) -> Experiment:
     """The experiment of a command line: the preset with every given flag applied."""
     import torch
 
+    from drift_policy.dagger import seeds
+
     given = {name: getattr(args, name) for name in OVERRIDES if getattr(args, name) is not None}
     if given.get("gate_distance") == math.inf:
         given["gate_distance"] = None  # no distance test
@@ -348,6 +350,10 @@ def resolve(args: Args) -> Experiment:
     device = args.device
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
+    settings = dataclasses.replace(PRESETS[args.preset], **given)
+    seeds.check_disjoint(
+        args.seed, settings.online_iterations, settings.eval_episodes, demo_attempts(settings)
+    )
     return Experiment(
         algo=args.algo,
         task=args.task,
@@ -357,7 +363,7 @@ def resolve(args: Args) -> Experiment:
         device=device,
         eval_split=args.eval_split,
         demos_path=args.demos_path,
-        settings=dataclasses.replace(PRESETS[args.preset], **given),
+        settings=settings,
     )
 
 
@@ -601,18 +607,18 @@ class EveryOther:
         self.steps += 1
 
 
-def write_videos(
-    runner: DaggerRunner, experiment: Experiment, env_id: str, kwargs: dict[str, Any], count: int
-) -> list[Path]:
+def write_videos(runner: DaggerRunner, experiment: Experiment, count: int) -> list[Path]:
     """``count`` learner-only episodes on the first evaluation seeds, as mp4."""
     import gymnasium as gym
     import torch
 
+    import drift_envs
     from drift_envs.video import EpisodeVideo
     from drift_policy.dagger import RolloutConfig, run_rollout
     from drift_policy.dagger.seeds import evaluation_seeds
 
-    env = gym.make(env_id, **kwargs, render_mode="rgb_array", render_width=320, render_height=240)
+    render = {"render_mode": "rgb_array", "render_width": 320, "render_height": 240}
+    env = gym.make(drift_envs.TASKS[experiment.task], **env_kwargs(experiment), **render)
     config = RolloutConfig(obs_names=runner.obs_names, obs_horizon=runner.policy.obs_horizon)
     seeds = evaluation_seeds(experiment.eval_split, count)
     folder = runner.run_dir / "videos"
@@ -659,14 +665,6 @@ def show_config(args: Args, experiment: Experiment) -> dict[str, Any]:
     }
 
 
-def is_complete(state: Any, settings: Preset) -> bool:
-    """Whether a checkpointed run state has done every epoch and iteration."""
-    return (
-        state.epochs_done >= settings.offline_epochs
-        and state.iterations_done >= settings.online_iterations
-    )
-
-
 def check_choices() -> None:
     """The choices written out above agree with the libraries'."""
     import typing
@@ -683,52 +681,43 @@ def check_choices() -> None:
 # -- main ----------------------------------------------------------------------------------
 
 
-def main(args: Args) -> dict[str, Any]:
-    experiment = resolve(args)
-    if args.show_config:
-        config = show_config(args, experiment)
-        print(json.dumps(config, indent=2))
-        return config
-    import gymnasium as gym
-    import torch
-    from tqdm import tqdm
-
-    import drift_envs
-    from drift_policy.dagger import DaggerRunner, seeds
-    from drift_policy.dagger.adapters import full_rank
+def open_run_folder(args: Args, experiment: Experiment, run_dir: Path) -> dict[str, Any] | None:
+    """``--fresh``, the experiment check, and where the run stands (said aloud): the summary
+    of a complete run, None for a run to start or resume."""
     from drift_policy.dagger.resume import read_state
 
-    check_choices()
-    settings = experiment.settings
-    seeds.check_disjoint(
-        experiment.seed, settings.online_iterations, settings.eval_episodes, demo_attempts(settings)
-    )
-    if args.threads is not None:
-        torch.set_num_threads(args.threads)
-    run_dir = run_folder(args)
     if args.fresh:
         deleted = clear_run_folder(run_dir)
         print(f"--fresh: deleted {', '.join(deleted) or 'nothing'} in {run_dir}; starting over")
     check_same_experiment(run_dir, experiment)
-    title = (
-        f"{experiment.algo} on {experiment.task} ({experiment.obs}, preset "
-        f"{experiment.preset}), run folder {run_dir}"
-    )
     state = read_state(run_dir) if run_dir.is_dir() else None
     if state is None:
         print(f"new run in {run_dir}")
-    elif is_complete(state, settings) and (run_dir / "summary.json").exists():
+    elif state.is_complete(experiment.settings) and (run_dir / "summary.json").exists():
         print(
             f"{run_dir} holds a complete run ({state.epochs_done} offline epochs, "
             f"{state.iterations_done} online iterations): nothing to train; its results "
             "follow (--fresh starts it over)."
         )
-        summary = json.loads((run_dir / "summary.json").read_text())
-        plot_results.print_run(summary, title)
-        return summary
+        return json.loads((run_dir / "summary.json").read_text())
+    return None  # the runner says from where it resumes
 
-    env_id = drift_envs.TASKS[experiment.task]
-    kwargs = env_kwargs(experiment)
+
+def make_runner(args: Args, experiment: Experiment, run_dir: Path) -> DaggerRunner:
+    """The demonstrations, env, policy, config and online store of the run, in a runner."""
+    import gymnasium as gym
+    import torch
+    from tqdm import tqdm
+
+    import drift_envs
+    from drift_policy.dagger import DaggerRunner
+    from drift_policy.dagger.adapters import full_rank
+
+    settings, env_id, kwargs = (
+        experiment.settings,
+        drift_envs.TASKS[experiment.task],
+        env_kwargs(experiment),
+    )
     dataset = collect_demos.cached(
         demos_path(args, experiment),
         env_id,
@@ -739,21 +728,18 @@ def main(args: Args) -> dict[str, Any]:
         progress=args.progress,
     )
     demos = Subset(dataset, settings.demos)
-
     torch.manual_seed(experiment.seed)
     env = gym.make(env_id, **kwargs)
     policy = make_policy(experiment, env)
     gate_cos = make_gate_cos(settings, demos, env)
     assert gate_cos is not None
-    config = dagger_config(experiment, full_rank(policy.noise_net), gate_cos)
-    online = online_store(run_dir, env_id, kwargs, experiment.algo)
-    runner = DaggerRunner(
-        config,
+    return DaggerRunner(
+        dagger_config(experiment, full_rank(policy.noise_net), gate_cos),
         policy,
         env,
         drift_envs.make_expert(env),
         demos,
-        online,
+        online_store(run_dir, env_id, kwargs, experiment.algo),
         obs_names(experiment),
         run_dir,
         make_eval_envs=lambda: gym.vector.SyncVectorEnv(
@@ -762,13 +748,34 @@ def main(args: Args) -> dict[str, Any]:
         progress=args.progress,
         log=tqdm.write,
     )
+
+
+def main(args: Args) -> dict[str, Any]:
+    experiment = resolve(args)
+    if args.show_config:
+        config = show_config(args, experiment)
+        print(json.dumps(config, indent=2))
+        return config
+    import torch
+
+    check_choices()
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    run_dir = run_folder(args)
+    title = f"{experiment.algo} on {experiment.task} ({experiment.obs}, {experiment.preset})"
+    title += f", run folder {run_dir}"
+    finished = open_run_folder(args, experiment, run_dir)
+    if finished is not None:
+        plot_results.print_run(finished, title)
+        return finished
+    runner = make_runner(args, experiment, run_dir)
     settings_file = {"variant": variant_name(args), "experiment": as_json(experiment)}
     (run_dir / SETTINGS).write_text(json.dumps(settings_file, indent=2) + "\n")
     summary = runner.run()
-    online.close()
-    env.close()
+    runner.online.close()  # type: ignore[attr-defined]
+    runner.env.close()
     if args.videos > 0:
-        write_videos(runner, experiment, env_id, kwargs, args.videos)
+        write_videos(runner, experiment, args.videos)
     if args.plots:
         plot_results.write_plots(plot_results.group_runs([run_dir]), run_dir / "plots")
         print(f"plots in {run_dir / 'plots'}")

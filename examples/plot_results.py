@@ -200,26 +200,7 @@ def print_run(summary: dict[str, Any], title: str) -> None:
     )
 
 
-def write_plots(groups: dict[str, list[Run]], out: str | Path) -> list[Path]:
-    """The four figures of the module docstring into ``out``; their paths."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    colours = {variant: f"C{i}" for i, variant in enumerate(groups)}
-    written = []
-
-    def save(fig: Any, name: str) -> None:
-        fig.tight_layout()
-        fig.savefig(out / name, dpi=120)
-        plt.close(fig)
-        written.append(out / name)
-
-    fig, ax = plt.subplots(figsize=(6, 4))
+def _success_vs_labels(ax: Any, groups: dict[str, list[Run]], colours: dict[str, str]) -> None:
     for variant, runs in groups.items():
         for run in runs:
             evals = [r for r in run.records if r.get("eval_success_rate") is not None]
@@ -233,10 +214,11 @@ def write_plots(groups: dict[str, list[Run]], out: str | Path) -> list[Path]:
             )
     ax.set(xlabel="expert labels (offline + online)", ylabel="success rate", ylim=(-0.02, 1.02))
     ax.set_title("Success rate against expert labels")
-    ax.legend()
-    save(fig, "success_vs_labels.png")
 
-    fig, ax = plt.subplots(figsize=(6, 4))
+
+def _batch_times(ax: Any, groups: dict[str, list[Run]], colours: dict[str, str]) -> None:
+    import numpy as np
+
     stages = ("offline", "online", "overall")
     width = 0.8 / len(groups)
     for i, (variant, runs) in enumerate(groups.items()):
@@ -248,29 +230,52 @@ def write_plots(groups: dict[str, list[Run]], out: str | Path) -> list[Path]:
     ax.set_xticks(np.arange(3) + width * (len(groups) - 1) / 2, stages)
     ax.set(ylabel="mean batch training time (ms)")
     ax.set_title("Batch training time per stage")
-    ax.legend()
-    save(fig, "batch_time.png")
 
-    for name, key, ylabel in (("loss.png", "loss", "training loss"), ("rank.png", "rank", "rank")):
+
+def _over_the_run(
+    ax: Any, groups: dict[str, list[Run]], colours: dict[str, str], key: str, ylabel: str
+) -> None:
+    for variant, runs in groups.items():
+        for run in runs:
+            ax.plot(
+                range(1, len(run.records) + 1),
+                [r[key] for r in run.records],
+                color=colours[variant],
+                alpha=0.8,
+                label=variant if run is runs[0] else None,
+            )
+        offline = sum(r["stage"] == "offline" for r in runs[0].records)
+        ax.axvline(offline + 0.5, color="grey", lw=0.5)
+    ax.set(xlabel="offline epochs, then online iterations", ylabel=ylabel)
+    if key == "loss":
+        ax.set_yscale("log")
+    ax.set_title(f"{ylabel.capitalize()} over the run (line: offline to online)")
+
+
+def write_plots(groups: dict[str, list[Run]], out: str | Path) -> list[Path]:
+    """The four figures of the module docstring into ``out``; their paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    colours = {variant: f"C{i}" for i, variant in enumerate(groups)}
+    figures = {
+        "success_vs_labels.png": lambda ax: _success_vs_labels(ax, groups, colours),
+        "batch_time.png": lambda ax: _batch_times(ax, groups, colours),
+        "loss.png": lambda ax: _over_the_run(ax, groups, colours, "loss", "training loss"),
+        "rank.png": lambda ax: _over_the_run(ax, groups, colours, "rank", "rank"),
+    }
+    for name, draw in figures.items():
         fig, ax = plt.subplots(figsize=(6, 4))
-        for variant, runs in groups.items():
-            for run in runs:
-                ax.plot(
-                    np.arange(1, len(run.records) + 1),
-                    [r[key] for r in run.records],
-                    color=colours[variant],
-                    alpha=0.8,
-                    label=variant if run is runs[0] else None,
-                )
-            offline = sum(r["stage"] == "offline" for r in runs[0].records)
-            ax.axvline(offline + 0.5, color="grey", lw=0.5)
-        ax.set(xlabel="offline epochs, then online iterations", ylabel=ylabel)
-        if key == "loss":
-            ax.set_yscale("log")
-        ax.set_title(f"{ylabel.capitalize()} over the run (line: offline to online)")
+        draw(ax)
         ax.legend()
-        save(fig, name)
-    return written
+        fig.tight_layout()
+        fig.savefig(out / name, dpi=120)
+        plt.close(fig)
+    return [out / name for name in figures]
 
 
 def main(args: Args) -> list[Path]:

@@ -70,8 +70,8 @@ def full_rank(module: nn.Module, name: str = "") -> int:
     return max(ranks)
 
 
-class FullRank:
-    """Plain layers at full rank throughout (bc, hg-dagger); the base of the other plans."""
+class AdapterPlan:
+    """The life cycle of the adapted module; this base keeps plain layers at full rank."""
 
     def __init__(self, config: DaggerConfig, top: int) -> None:
         self.config = config
@@ -118,7 +118,11 @@ class FullRank:
         )
 
 
-class Modulated(FullRank):
+class FullRank(AdapterPlan):
+    """Plain layers at full rank throughout (bc, hg-dagger)."""
+
+
+class Modulated(AdapterPlan):
     """Rank modulation (drift-dagger, the paper's D(RR))."""
 
     def start(self) -> Structure:
@@ -140,7 +144,7 @@ class Modulated(FullRank):
         return max(layer.current_rank for _, layer in modulated_layers(module))
 
 
-class LoRAAtSwitch(FullRank):
+class LoRAAtSwitch(AdapterPlan):
     """Full rank offline, LoRA adapters of rank r_min from the switch on (D(L))."""
 
     def to_online(self, module: nn.Module, optimizer: torch.optim.Optimizer) -> Structure | None:
@@ -189,7 +193,7 @@ class LoRAScheduled(LoRAAtSwitch):
         return None
 
 
-def plan_for(config: DaggerConfig, module: nn.Module, name: str = "") -> FullRank:
+def plan_for(config: DaggerConfig, module: nn.Module, name: str = "") -> AdapterPlan:
     """The plan of ``config.algo`` for ``module`` (the plain module, before any adapter)."""
     algorithm = config.algorithm
     top = full_rank(module, name)

@@ -135,10 +135,6 @@ class DaggerRunner:
         """The acting policy (the EMA's average when there is one) as an actor."""
         return self.trainer.actor(generator)
 
-    def checkpointed_state(self) -> RunState | None:
-        """Where the run in ``run_dir`` stands (None: nothing checkpointed yet)."""
-        return resume.read_state(self.run_dir)
-
     # -- the run ------------------------------------------------------------------------
 
     def run(self) -> dict[str, Any]:
@@ -190,7 +186,7 @@ class DaggerRunner:
     def _resume(self, saved: dict[str, Any]) -> RunState:
         resume.check_config(saved["config"], self.config.to_dict(), self.run_dir)
         state = RunState.from_dict(saved["state"])
-        self.trainer.load_state_dict(state.structure, saved["trainer"])
+        self.trainer.restore(state.structure, saved["trainer"])
         resume.cut_back(self.online, self.metrics, saved)
         for index in range(saved["online_episodes"]):
             self._add_episode(self.online, index)
@@ -207,7 +203,8 @@ class DaggerRunner:
         }
         resume.save_atomically(contents, self.run_dir / resume.CHECKPOINT)
 
-    def _record(self, state: RunState, record: dict[str, Any]) -> None:
+    def _commit(self, state: RunState, record: dict[str, Any]) -> None:
+        """Append the unit's metrics line (with the running totals), then checkpoint."""
         record.update(
             algo=self.config.algo,
             rank=self.rank(),
@@ -271,7 +268,7 @@ class DaggerRunner:
             if last and cfg.eval_after_offline:
                 record.update(self._evaluate())
             state.epochs_done = epoch
-            self._record(state, record)
+            self._commit(state, record)
             bar.update(1)
         bar.close()
 
@@ -312,7 +309,7 @@ class DaggerRunner:
             ):
                 record.update(self._evaluate())
             state.iterations_done = iteration
-            self._record(state, record)
+            self._commit(state, record)
             bar.set_postfix(
                 loss=f"{stats['loss']:.4f}",
                 labels=state.labels_online,

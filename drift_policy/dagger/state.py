@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 from drift_policy.dagger.adapters import Structure
 
-if TYPE_CHECKING:
-    from drift_policy.dagger.config import DaggerConfig
+
+class RunLength(Protocol):
+    """How long a run is (a DaggerConfig, or an example's preset)."""
+
+    offline_epochs: int
+    online_iterations: int
 
 
 @dataclasses.dataclass
@@ -25,13 +29,14 @@ class RunState:
     online_failures: int = 0
     sessions: list[dict[str, Any]] = dataclasses.field(default_factory=list)  # machine per part
 
-    def is_complete(self, config: DaggerConfig) -> bool:
+    def is_complete(self, config: RunLength) -> bool:
+        """Every epoch and iteration of ``config`` is done."""
         return (
             self.epochs_done >= config.offline_epochs
             and self.iterations_done >= config.online_iterations
         )
 
-    def describe(self, config: DaggerConfig) -> str:
+    def describe(self, config: RunLength) -> str:
         """Where the run stands, in words (for messages on resuming)."""
         if self.is_complete(config):
             return (

@@ -25,7 +25,7 @@ from drift_policy.diffusion import EMA
 class Trainer:
     """Trains ``policy`` (its sub-module ``adapt`` carries the adapter) as ``config`` says.
 
-    A fresh run calls :meth:`start`; a resumed one :meth:`load_state_dict` with what
+    A fresh run calls :meth:`start`; a resumed one :meth:`restore` with what
     :meth:`state_dict` saved. The clock counts training compute only: optimizer steps with
     their EMA updates (``clock.batch()``) and rank changes (``clock.extra()``).
     """
@@ -76,7 +76,7 @@ class Trainer:
             "clock_total": self.clock.total,
         }
 
-    def load_state_dict(self, structure: Structure, saved: dict[str, Any]) -> None:
+    def restore(self, structure: Structure, saved: dict[str, Any]) -> None:
         """A resumed run: rebuild the recorded structure, then load every state."""
         cfg = self.config
         self.plan.build(self.module, structure)
