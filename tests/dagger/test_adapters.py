@@ -1,0 +1,79 @@
+"""The adapter plan of each algorithm, on a real diffusion policy: the structure it starts
+with, the rank through bootstrapping and after the switch to online adaptation, and a
+rebuilt module that loads the checkpointed state."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import drift_policy as dp
+from drift_policy.dagger import DaggerConfig
+from drift_policy.dagger.adapters import Structure, full_rank
+from drift_policy.dagger.training import Trainer
+from drift_policy.diffusion import DiffusionPolicy, PolicyConfig
+
+EPOCHS, R_MIN = 4, 4
+
+
+def _policy() -> DiffusionPolicy:
+    torch.manual_seed(0)
+    config = PolicyConfig(
+        action_dim=3, obs_shapes={"state": (5,)}, down_dims=(16, 32), diffusion_step_embed_dim=16
+    )
+    return DiffusionPolicy(config)
+
+
+# (algo, decay): structure at the start, rank before epoch 1, rank after the switch.
+CASES = [
+    ("bc", "linear", Structure("none"), 32, 32),
+    ("hg-dagger", "linear", Structure("none"), 32, 32),
+    ("drift-dagger", "linear", Structure("modulation"), 32, R_MIN),
+    ("drift-dagger", "none", Structure("modulation"), 32, R_MIN),
+    ("drift-dagger-lora", "linear", Structure("none"), 32, R_MIN),
+    ("drift-dagger-lora-sched", "linear", Structure("lora", 32), 32, R_MIN),
+    ("drift-dagger-lora-sched", "none", Structure("lora", 32), 32, R_MIN),
+]
+
+
+@pytest.mark.parametrize(("algo", "decay", "structure", "first", "online"), CASES)
+def test_each_plan_through_its_life_cycle(algo, decay, structure, first, online):
+    policy = _policy()
+    assert full_rank(policy.noise_net) == 32
+    config = DaggerConfig(
+        algo=algo, offline_epochs=EPOCHS, r_min=R_MIN, decay=decay, tau=None, fused_adam=False
+    )
+    trainer = Trainer(config, policy, "noise_net", torch.device("cpu"))
+    start = trainer.plan.start()
+    assert start == structure
+    trainer.start(start)
+    assert trainer.rank() == first
+    scheduled = algo in ("drift-dagger", "drift-dagger-lora-sched") and decay != "none"
+    assert (trainer.scheduler is not None) == scheduled
+    ranks = []
+    for _ in range(EPOCHS):
+        trainer.end_epoch()
+        ranks.append(trainer.rank())
+    changed = trainer.to_online()
+    assert trainer.rank() == online
+    if trainer.scheduler is not None:  # linear from 32 to 4 over 4 epochs
+        assert ranks == [25, 18, 11, 4]
+    assert changed == (Structure("lora", R_MIN) if algo == "drift-dagger-lora" else None)
+    # Every trainable tensor is in the optimizer, in the module's order, in one group.
+    trainable = [p for p in policy.parameters() if p.requires_grad]
+    assert [id(p) for p in trainer.optimizer.param_groups[0]["params"]] == [
+        id(p) for p in trainable
+    ]
+    assert len(trainer.optimizer.param_groups) == 1
+
+    # A fresh policy with the recorded structure restores the same module and state.
+    saved = trainer.state_dict()
+    again = Trainer(config, _policy(), "noise_net", torch.device("cpu"))
+    again.restore(changed or start, saved)
+    assert again.rank() == online
+    for (name, a), b in zip(
+        policy.state_dict().items(), again.policy.state_dict().values(), strict=True
+    ):
+        torch.testing.assert_close(b, a, rtol=0, atol=0, msg=name)
+    if algo == "drift-dagger":
+        assert dp.max_rank(again.module) == 32
