@@ -21,8 +21,12 @@ DOOR_START = (0.0, 0.1)  # start range of the door's opening angle (rad)
 SUCCESS_ANGLE = 0.5  # rad the door must be opened by
 OVEN_TOP = 0.31  # m above the counter: the oven's outer height
 # The start pose: the gripper in front of the oven, pointing at it (rolled a quarter turn from
-# the top-down grasp, fingers closing vertically), open; the camera above, front right.
-START_TCP = (0.35, -0.25, COUNTER_HEIGHT + 0.22)
+# the top-down grasp, fingers closing vertically), open; the camera above, front right. The
+# camera looks at the TCP, so the TCP's start decides what the first image shows: 0.2 m in
+# front of the handle's nominal grasp point (0.505, -0.015, 1.755), 5 cm to its left and 4.5 cm
+# above it, the handle is near the middle of the image for every oven shift and the hand is
+# not between it and the camera. See assets/xarm7_dual/README.md, "Start pose and first image".
+START_TCP = (0.45, -0.20, COUNTER_HEIGHT + 0.20)
 START_EULER = (np.pi / 2, 0.0, 0.0)
 START_CAMERA = (0.75, -0.35, COUNTER_HEIGHT + 0.50)
 
@@ -156,8 +160,10 @@ class MicrowaveEnv(MVSEnv):
 
     ## Starting state
 
-    Both arms start in one fixed pose: the TCP at (0.35, -0.25, 1.82) pointing at the oven
-    (roll pi/2), gripper open; the camera at (0.75, -0.35, 2.10) looking at the fingertips.
+    Both arms start in one fixed pose: the TCP at (0.45, -0.20, 1.80) pointing at the oven
+    (roll pi/2), 0.2 m in front of the handle, gripper open; the camera at (0.75, -0.35, 2.10)
+    looking at the fingertips and past them at the handle (in view at reset on all of seeds
+    0-99: at least 20 handle pixels in the 96 x 96 image, median 81, fewest 68).
     The oven stands at (0.45, 0.23) on the counter shifted by x in [-0.03, 0.03] and y in
     [-0.04, 0.04] m, and the door starts at rest opened by an angle in [0, 0.1] rad, all
     uniform from ``self.np_random``.

@@ -21,6 +21,14 @@ MIN_START_DISTANCE = 0.15
 CUBE_X = (0.35, 0.55)
 CUBE_Y = (-0.10, 0.05)
 CUBE_YAW = (-np.pi / 4, np.pi / 4)  # a cube repeats every quarter turn
+# The start pose. The camera looks at the TCP, so the TCP's start decides what the first image
+# shows: over the middle of the cube's start region (x 0.45, y -0.025), 0.25 m up (0.2 m above
+# the cube's top), the whole start region is in the image (a cube anywhere on a 5 x 4 grid
+# over it, turned 0 or 45 deg, shows at least 77 pixels at 96 x 96) and the hand is above the
+# cube, not between it and the camera. See assets/xarm7_dual/README.md, "Start pose and
+# first image".
+START_TCP = (0.45, -0.025, 0.25)
+START_CAMERA = (0.75, -0.30, 0.50)
 
 
 class PickPlaceTask(Task):
@@ -32,9 +40,9 @@ class PickPlaceTask(Task):
 
     def start_targets(self) -> IKTargets:
         return IKTargets(
-            tcp_pos=np.array([0.30, 0.0, 0.30]),
+            tcp_pos=np.array(START_TCP),
             tcp_rot=GRIPPER_DOWN,
-            camera_pos=np.array([0.75, -0.30, 0.50]),
+            camera_pos=np.array(START_CAMERA),
             opening=0.085,
         )
 
@@ -182,12 +190,15 @@ class PickPlaceEnv(MVSEnv):
 
     ## Starting state
 
-    Both arms start in one fixed pose (TCP at (0.30, 0, 0.30) pointing down, gripper open;
-    camera at (0.75, -0.30, 0.50) looking at the fingertips). The cube (0.05 m, 0.1 kg) rests
-    on the floor with its centre drawn uniformly from x in [0.35, 0.55], y in [-0.10, 0.05]
-    (rejection-sampled to lie at least 0.15 m from the target) and a yaw uniform in
-    [-pi/4, pi/4], all from ``self.np_random``. The target is fixed at (0.45, 0.10) on the
-    floor (radius 0.02 m, no collision).
+    Both arms start in one fixed pose: the TCP at (0.45, -0.025, 0.25) pointing down, over the
+    middle of the cube's start region, gripper open; the camera at (0.75, -0.30, 0.50) looking
+    at the fingertips. The camera follows the TCP, so this start is what makes the first image
+    show the work: the cube is in view at reset wherever it starts (at least 20 of its pixels
+    in the 96 x 96 image on all of seeds 0-99, median 102, fewest 71) and the hand is above
+    it, not in front of it. The cube (0.05 m, 0.1 kg) rests on the floor with its centre drawn
+    uniformly from x in [0.35, 0.55], y in [-0.10, 0.05] (rejection-sampled to lie at least
+    0.15 m from the target) and a yaw uniform in [-pi/4, pi/4], all from ``self.np_random``.
+    The target is fixed at (0.45, 0.10) on the floor (radius 0.02 m, no collision).
 
     ## Episode end
 

@@ -93,11 +93,30 @@ def expert_success_rate(
     return float(np.mean(successes))
 
 
+def viewpoint_geoms(env: MVSEnv, renderer: mujoco.Renderer) -> np.ndarray:
+    """The geom id seen at each pixel of the ``viewpoint`` image (-1 where no geom is seen),
+    from ``renderer``'s segmentation pass (a renderer with segmentation enabled)."""
+    renderer.update_scene(env.data, camera=scene.CAMERA_NAME)
+    segmentation = renderer.render()
+    is_geom = segmentation[:, :, 1] == int(mujoco.mjtObj.mjOBJ_GEOM)
+    return np.where(is_geom, segmentation[:, :, 0], -1)
+
+
+def object_geom(env: MVSEnv) -> int:
+    """The geom of the task's object: the cube (pick and place) or the handle (microwave)."""
+    task = env.task
+    return task.cube_geom if hasattr(task, "cube_geom") else task.handle_geom
+
+
+def object_pixels(env: MVSEnv, renderer: mujoco.Renderer) -> int:
+    """How many ``viewpoint`` pixels show the task's object (occlusion counted)."""
+    return int(np.count_nonzero(viewpoint_geoms(env, renderer) == object_geom(env)))
+
+
 def pad_centroids(env: MVSEnv, renderer: mujoco.Renderer) -> list[tuple[int, np.ndarray]]:
     """Pixel count and centroid (row, col) of each finger pad in the ``viewpoint`` image,
     from ``renderer``'s segmentation pass."""
-    renderer.update_scene(env.data, camera=scene.CAMERA_NAME)
-    geom_ids = renderer.render()[:, :, 0]
+    geom_ids = viewpoint_geoms(env, renderer)
     found = []
     for name in scene.PAD_GEOMS:
         rows, cols = np.nonzero(geom_ids == env.model.geom(name).id)

@@ -36,7 +36,7 @@ def test_wheel_installs_and_runs_from_another_directory(tmp_path):
         check=True,
         timeout=600,
     )
-    (wheel,) = wheel_dir.glob("drift-*.whl")
+    (wheel,) = wheel_dir.glob("drift_mvs-*.whl")  # the distribution drift-mvs
     env_dir = tmp_path / "venv"
     venv.create(env_dir, with_pip=True)
     python = env_dir / "bin" / "python"
