@@ -184,7 +184,7 @@ def breakdown(actions: list[np.ndarray], steps: int, backend: str) -> None:
     print(f"  IK (action -> servo targets): {1e3 * t_ik / n:.3f} ms")
     if backend == "mink":
         print(f"    QP iterations per step: {ik.iterations}; {env.robot_model.nv} variables")
-        pairs = sum(len(limit.geom_id_pairs) for limit in ik._collision_limits)
+        pairs = sum(len(limit.pairs) for limit in ik._collision_limits)
         print(
             f"    collision pairs: {pairs} candidate, {rows[0] / max(counted[0], 1):.1f} active"
             f" rows per step (the rest culled by bounding spheres)"

@@ -31,6 +31,14 @@ WORLD_UP = np.array([0.0, 0.0, 1.0])
 WORLD_UP.setflags(write=False)
 
 
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The cross product of two 3-vectors (a few times faster than ``np.cross`` for one pair,
+    which matters in the IK's inner loop)."""
+    return np.array(
+        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    )
+
+
 def euler_to_matrix(euler: np.ndarray) -> np.ndarray:
     """``Rz(yaw) @ Ry(pitch) @ Rx(roll)`` for ``euler = (roll, pitch, yaw)`` in radians."""
     roll, pitch, yaw = (float(v) for v in euler)

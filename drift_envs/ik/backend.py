@@ -1,12 +1,15 @@
-"""The interface every IK backend implements (mink, placo) and the tuning they share."""
+"""The interface every IK backend implements (mink, placo) and the tuning they share.
+
+Backend-neutral: nothing here imports a solver. The collision pairs both backends keep apart
+are in :mod:`drift_envs.ik.collisions`, the image-roll formula in
+:mod:`drift_envs.ik.image_roll`.
+"""
 
 from __future__ import annotations
 
 import abc
 from collections.abc import Sequence
-from dataclasses import dataclass
 
-import mink
 import mujoco
 import numpy as np
 
@@ -27,8 +30,9 @@ RAIL_POSTURE_SHARE = 10.0
 DAMPING = 1e-4
 # Joint ranges are kept this far (rad or m) from their ends.
 JOINT_LIMIT_MARGIN = 0.005
-# Task costs in mink's convention: a cost multiplies the task's residual, so the QP weighs the
-# squared residual with cost**2. Relative to the TCP position (1 per metre).
+# Task costs as a cost multiplying the task's residual (mink's convention; placo's weights are
+# their squares): the QP weighs the squared residual with cost**2. Relative to the TCP position
+# (1 per metre).
 TCP_ORIENTATION_COST = 0.5
 CAMERA_ORIENTATION_COST = 0.5  # a full camera orientation ("ee" space)
 LOOK_AT_COST = 0.5
@@ -36,46 +40,6 @@ LEVEL_COST = 0.5
 # Levenberg-Marquardt damping of the TCP, camera and look-at tasks: a far target adds
 # LM_DAMPING * |cost * error|^2 to the QP's diagonal, which keeps long moves smooth.
 LM_DAMPING = 1.0
-
-
-@dataclass(frozen=True)
-class CollisionGroup:
-    """Geom pairs (each of ``geoms_a`` with each of ``geoms_b``) the IK keeps apart.
-
-    Attributes:
-        geoms_a, geoms_b: MuJoCo geom ids (colliding geoms only).
-        minimum_distance: the gap (m) each pair keeps.
-        detection_distance: pairs farther apart than this (m) are not constrained.
-    """
-
-    geoms_a: tuple[int, ...]
-    geoms_b: tuple[int, ...]
-    minimum_distance: float
-    detection_distance: float
-
-
-def _subtree_geoms(model: mujoco.MjModel, body: str) -> tuple[int, ...]:
-    ids = mink.get_subtree_geom_ids(model, model.body(body).id)
-    return tuple(g for g in ids if model.geom_contype[g] or model.geom_conaffinity[g])
-
-
-def collision_groups(model: mujoco.MjModel) -> tuple[CollisionGroup, CollisionGroup]:
-    """The two arms against each other (0.03 m apart, from link2 out), and each arm from
-    link4 out against the floor (0.002 m)."""
-    low = _subtree_geoms(model, scene.GRIPPER_ARM + "link4") + _subtree_geoms(
-        model, scene.CAMERA_ARM + "link4"
-    )
-    return (
-        CollisionGroup(
-            _subtree_geoms(model, scene.GRIPPER_ARM + "link2"),
-            _subtree_geoms(model, scene.CAMERA_ARM + "link2"),
-            minimum_distance=0.03,
-            detection_distance=0.1,
-        ),
-        CollisionGroup(
-            low, (model.geom(scene.FLOOR_GEOM).id,), minimum_distance=0.002, detection_distance=0.05
-        ),
-    )
 
 
 def joint_speeds() -> dict[str, float]:

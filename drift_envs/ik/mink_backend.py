@@ -5,7 +5,6 @@ from __future__ import annotations
 import mink
 import mujoco
 import numpy as np
-from mink.limits.collision_avoidance_limit import compute_contact_normal_jacobian
 
 from drift_envs import scene
 from drift_envs.ik.backend import (
@@ -18,52 +17,12 @@ from drift_envs.ik.backend import (
     RAIL_POSTURE_SHARE,
     TCP_ORIENTATION_COST,
     IKBackend,
-    collision_groups,
     joint_speeds,
 )
-from drift_envs.ik.level_task import LevelTask
+from drift_envs.ik.collisions import collision_groups, group_pairs
+from drift_envs.ik.mink_collision_limit import CollisionLimit
+from drift_envs.ik.mink_level_task import LevelTask
 from drift_envs.ik.targets import IKTargets
-
-
-class _CollisionLimit(mink.CollisionAvoidanceLimit):
-    """mink's collision avoidance, with its bound on the QP's displacement and a push back.
-
-    For each geom pair closer than ``collision_detection_distance`` the normal displacement
-    towards each other is bounded by ``gain * (d - d_min)``. Two differences to mink 1.3's own
-    bound ``gain * (d - d_min) / dt`` (zero once ``d < d_min``): it is a displacement like the
-    QP's other constraints (divided by a 20 ms dt it let one step close 40 times the gap), and
-    below ``d_min`` it turns negative and pushes the pair apart, so the second-order creep of
-    sliding contacts (closest points switching between boxes and capsules) cannot accumulate.
-    Only pairs within range become QP rows. With ``push_back = False`` the bound is clipped
-    at zero (never approach, never push): always feasible, the fallback when pushing apart
-    and the other limits cannot all be met in one step.
-    """
-
-    push_back: bool = True
-
-    def compute_qp_inequalities(self, configuration: mink.Configuration, dt: float):
-        del dt
-        model, data = self.model, configuration.data
-        if self.broadphase and self.max_num_contacts >= self.broadphase_min_pairs:
-            indices = self._broadphase_survivors(data)
-        else:
-            indices = range(self.max_num_contacts)
-        rows, bounds = [], []
-        far = self.collision_detection_distance
-        for idx in indices:
-            geom1, geom2 = self.geom_id_pairs[idx]
-            dist = mujoco.mj_geomDistance(model, data, geom1, geom2, far, self._fromto)
-            if dist >= far - 1e-12:
-                continue
-            row = compute_contact_normal_jacobian(
-                model, data, geom1, geom2, self._fromto, self._normal, self._jac1, self._jac2
-            )
-            rows.append(-row if dist >= 0 else row)  # the normal flips inside a penetration
-            bound = self.gain * (dist - self.minimum_distance_from_collisions)
-            bounds.append(bound if self.push_back else max(bound, 0.0))
-        if not rows:
-            return mink.Constraint()
-        return mink.Constraint(G=np.array(rows), h=np.array(bounds))
 
 
 class MinkIK(IKBackend):
@@ -73,15 +32,16 @@ class MinkIK(IKBackend):
     frame task whose target keeps the current rotation, so its error is the position alone), a
     ``LookAtTask`` (optical axis through the look-at point) and a :class:`LevelTask` (image x
     axis horizontal), or a full frame task when an orientation is given; a small posture task.
-    Limits: joint ranges, joint and rail speeds, and collision avoidance between the two arms
-    and between each arm and the floor. The fingers are set from the opening and frozen in the
+    Limits: joint ranges, joint and rail speeds, and collision avoidance
+    (:class:`drift_envs.ik.mink_collision_limit.CollisionLimit`) between the two arms and
+    between each arm and the floor. The fingers are set from the opening and frozen in the
     QP. QP solver: daqp.
 
     Args: those of :class:`IKBackend`.
     """
 
     def _build(self, posture: np.ndarray) -> None:
-        model, posture_cost = self.model, self.posture_cost
+        model = self.model
         self.configuration = mink.Configuration(model)
         self._q_idx = scene.joint_qpos_indices(model, scene.ROBOT_JOINTS)
         self._finger_idx = scene.joint_qpos_indices(model, scene.FINGER_JOINTS)
@@ -92,7 +52,13 @@ class MinkIK(IKBackend):
         )
         self._tcp_id = model.site(scene.TCP_SITE).id
         self._camera_id = model.site(scene.CAMERA_SITE).id
+        self._build_tasks(posture)
+        self._build_limits()
+        self.reset(posture)
 
+    def _build_tasks(self, posture: np.ndarray) -> None:
+        """The frame, look-at, level and posture tasks (see the class docstring)."""
+        model, posture_cost = self.model, self.posture_cost
         self.tcp_task = mink.FrameTask(
             scene.TCP_SITE,
             "site",
@@ -128,12 +94,15 @@ class MinkIK(IKBackend):
         self.posture_task = mink.PostureTask(model, cost=cost)
         self.set_posture(posture)
 
+    def _build_limits(self) -> None:
+        """Joint ranges (the fingers exempt), joint and rail speeds, collision avoidance."""
+        model = self.model
         self._collision_limits = [
-            _CollisionLimit(
+            CollisionLimit(
                 model,
-                [(list(group.geoms_a), list(group.geoms_b))],
-                minimum_distance_from_collisions=group.minimum_distance,
-                collision_detection_distance=group.detection_distance,
+                group_pairs(model, group),
+                minimum_distance=group.minimum_distance,
+                detection_distance=group.detection_distance,
             )
             for group in collision_groups(model)
         ]
@@ -146,7 +115,6 @@ class MinkIK(IKBackend):
             mink.VelocityLimit(model, joint_speeds()),
             *self._collision_limits,
         ]
-        self.reset(posture)
 
     def set_posture(self, q: np.ndarray) -> None:
         full = self.configuration.q

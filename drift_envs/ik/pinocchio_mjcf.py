@@ -77,13 +77,8 @@ def pinocchio_geometry_names(model: mujoco.MjModel) -> dict[int, str]:
     return names
 
 
-def pinocchio_mjcf(model: mujoco.MjModel) -> str:
-    """A self-contained MJCF document of ``model``'s bodies, joints, geoms and sites."""
-    if not isinstance(model, mujoco.MjModel):
-        raise InvalidArgumentError(f"model must be a mujoco.MjModel, got {type(model).__name__}")
-    root = ET.Element("mujoco", model="drift_robot")
-    ET.SubElement(root, "compiler", angle="radian", autolimits="false")
-    worldbody = ET.SubElement(root, "worldbody")
+def _add_bodies(model: mujoco.MjModel, worldbody: ET.Element) -> dict[int, ET.Element]:
+    """Every body under the root body, with its compiled pose and inertia; by body id."""
     bodies = {0: ET.SubElement(worldbody, "body", name=ROOT_BODY)}
     for b in range(1, model.nbody):
         element = ET.SubElement(
@@ -103,6 +98,11 @@ def pinocchio_mjcf(model: mujoco.MjModel) -> str:
                 diaginertia=_numbers(model.body_inertia[b]),
             )
         bodies[b] = element
+    return bodies
+
+
+def _add_joints(model: mujoco.MjModel, bodies: dict[int, ET.Element]) -> None:
+    """Every (hinge or slide) joint in its body, before the body's children."""
     for j in range(model.njnt):
         kind = _JOINT_TYPES.get(int(model.jnt_type[j]))
         name = model.joint(j).name
@@ -124,6 +124,10 @@ def pinocchio_mjcf(model: mujoco.MjModel) -> str:
         body = bodies[int(model.jnt_bodyid[j])]
         position = sum(1 for child in body if child.tag in ("inertial", "joint"))
         body.insert(position, ET.Element("joint", attributes))
+
+
+def _add_geoms_and_sites(model: mujoco.MjModel, bodies: dict[int, ET.Element]) -> None:
+    """The colliding primitive geoms and every site (pinocchio's frames)."""
     for g in pinocchio_geometry_names(model):
         kind, n_size = _GEOM_TYPES[int(model.geom_type[g])]
         ET.SubElement(
@@ -144,4 +148,15 @@ def pinocchio_mjcf(model: mujoco.MjModel) -> str:
             pos=_numbers(model.site_pos[s]),
             quat=_numbers(model.site_quat[s]),
         )
+
+
+def pinocchio_mjcf(model: mujoco.MjModel) -> str:
+    """A self-contained MJCF document of ``model``'s bodies, joints, geoms and sites."""
+    if not isinstance(model, mujoco.MjModel):
+        raise InvalidArgumentError(f"model must be a mujoco.MjModel, got {type(model).__name__}")
+    root = ET.Element("mujoco", model="drift_robot")
+    ET.SubElement(root, "compiler", angle="radian", autolimits="false")
+    bodies = _add_bodies(model, ET.SubElement(root, "worldbody"))
+    _add_joints(model, bodies)
+    _add_geoms_and_sites(model, bodies)
     return ET.tostring(root, encoding="unicode")

@@ -27,22 +27,23 @@ from drift_envs.ik.backend import (
     RAIL_POSTURE_SHARE,
     TCP_ORIENTATION_COST,
     IKBackend,
-    collision_groups,
     joint_speeds,
 )
-from drift_envs.ik.level_task import cross3
+from drift_envs.ik.collisions import collision_groups, group_pairs
+from drift_envs.ik.image_roll import image_roll
 from drift_envs.ik.pinocchio_mjcf import pinocchio_geometry_names, pinocchio_mjcf, plane_geoms
 from drift_envs.ik.targets import IKTargets
-from drift_envs.rotations import WORLD_UP
+from drift_envs.rotations import WORLD_UP, cross3
 
 try:
-    import coal
+    import coal  # placo's collision library, installed with it
     import pinocchio
     import placo
-except ImportError as exc:  # the optional extra is not installed
+except ImportError as exc:  # the optional extra is not installed (the cause is chained)
     raise MissingDependencyError(
-        f'ik_backend="placo" needs the optional dependencies placo and pin==3.8.0 ({exc}); '
-        'install them with: pip install "drift-mvs[placo]"'
+        'ik_backend="placo" needs the placo IK solver (the packages placo and pin 3.8.0), '
+        'which is not installed (the default ik_backend="mink" needs nothing more). '
+        'Install it with: pip install "drift-mvs[placo]"'
     ) from exc
 
 CAMERA_AXIS = np.array([0.0, 0.0, -1.0])  # a MuJoCo camera looks along its -z axis
@@ -105,7 +106,7 @@ class PlacoIK(IKBackend):
       task on the optical axis whose target axis is set before every QP to the direction
       from the camera to the look-at point; the level image is an orientation task towards
       the current camera frame rolled level, masked (in a custom frame) to the one row of
-      :class:`drift_envs.ik.level_task.LevelTask`: the image roll and its gradient. With a
+      :func:`drift_envs.ik.image_roll.image_roll`: the image roll and its gradient. With a
       full camera orientation (``"ee"`` space) an orientation task replaces both;
     - a posture task per group (arm joints, rails ten times heavier);
     - joint ranges (hard), joint and rail speeds (hard), and placo's collision-avoidance
@@ -202,15 +203,14 @@ class PlacoIK(IKBackend):
             )
         count = 0
         for group in (arms, floor):
-            for a in group.geoms_a:
-                for b in group.geoms_b:
-                    collision_model.addCollisionPair(
-                        pinocchio.CollisionPair(
-                            collision_model.getGeometryId(names[a]),
-                            collision_model.getGeometryId(names[b]),
-                        )
+            for a, b in group_pairs(model, group):
+                collision_model.addCollisionPair(
+                    pinocchio.CollisionPair(
+                        collision_model.getGeometryId(names[a]),
+                        collision_model.getGeometryId(names[b]),
                     )
-                    count += 1
+                )
+                count += 1
         return count
 
     def _harden_collisions(self, hard: bool) -> None:
@@ -315,25 +315,25 @@ class PlacoIK(IKBackend):
         return mu
 
     def _roll_level(self, rot: np.ndarray) -> None:
-        """Set the level task to the image roll ``atan2(x . u, y . u)`` and its gradient.
+        """Set the level task to the image roll and its gradient
+        (:func:`drift_envs.ik.image_roll.image_roll`, as mink's
+        :class:`drift_envs.ik.mink_level_task.LevelTask`).
 
         The task is placo's orientation task towards the current camera frame rolled level
         (so its error is the roll, about the optical axis), masked to one row in a custom
-        frame: the row ``g`` with ``g . J_w`` the roll's derivative (that of
-        :class:`drift_envs.ik.level_task.LevelTask`). As ``g . z = 1``, the row's error is
-        the roll itself. Off when the camera looks straight up or down (roll undefined).
+        frame: the row ``g`` with ``g . J_w`` the roll's derivative. As ``g . z = 1``, the
+        row's error is the roll itself. Off when the roll is undefined.
         """
-        x_axis, y_axis, z_axis = rot[:, 0], rot[:, 1], rot[:, 2]
-        s, c = float(x_axis @ WORLD_UP), float(y_axis @ WORLD_UP)
-        norm_sq = s * s + c * c
-        if norm_sq < 1e-6:
+        roll = image_roll(rot)
+        if roll is None:
             self.level_task.configure("level", "soft", 0.0)
             return
+        z_axis = rot[:, 2]
         right = cross3(-z_axis, WORLD_UP)
         right /= np.linalg.norm(right)
         self.level_task.R_world_frame = np.column_stack([right, cross3(z_axis, right), z_axis])
         gradient = np.zeros((3, 3))
-        gradient[0] = (c * cross3(x_axis, WORLD_UP) - s * cross3(y_axis, WORLD_UP)) / norm_sq
+        gradient[0] = roll[1]
         self.level_task.mask.R_custom_world = gradient
         self.level_task.configure("level", "soft", LEVEL_COST**2)
 

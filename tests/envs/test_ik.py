@@ -10,12 +10,14 @@ import pytest
 from drift_envs import scene
 from drift_envs.errors import InvalidArgumentError
 from drift_envs.ik import IKTargets, make_ik_backend
-from drift_envs.ik.level_task import LevelTask
+from drift_envs.ik.image_roll import image_roll
+from drift_envs.ik.mink_level_task import LevelTask
 from drift_envs.rotations import (
     CAMERA_FORWARD,
     GRIPPER_DOWN,
     euler_to_matrix,
     from_relative_euler,
+    rotation_from_vector,
 )
 from drift_envs.tasks.base import READY_POSTURE
 from drift_envs.tasks.pick_place import PickPlaceEnv
@@ -38,47 +40,69 @@ def robot_model() -> mujoco.MjModel:
     return scene.robot_spec(spec, ("cube", "target")).compile()
 
 
-def test_level_task_jacobian_matches_finite_differences(robot_model):
-    config = mink.Configuration(robot_model)
-    task = LevelTask(scene.CAMERA_SITE)
-    q_idx = scene.joint_qpos_indices(robot_model, scene.ROBOT_JOINTS)
+def _random_rotation(rng: np.random.Generator) -> np.ndarray:
+    return rotation_from_vector(rng.normal(size=3) * 2.0)
+
+
+def test_image_roll_gradient_matches_finite_differences():
+    """The one image-roll formula of both backends: d roll / dt = g . omega for a world-frame
+    angular velocity omega, checked by turning the frame about each world axis."""
     rng = np.random.default_rng(0)
     eps = 1e-6
-    for _ in range(5):
-        q = config.q
-        q[q_idx] = _random_robot_q(robot_model, rng)
-        config.update(q)
-        jac = task.compute_jacobian(config)
-        numeric = np.zeros_like(jac)
-        for i in range(robot_model.nv):
-            dq = np.zeros(robot_model.nv)
-            dq[i] = eps
-            plus, minus = q.copy(), q.copy()
-            mujoco.mj_integratePos(robot_model, plus, dq, 1.0)
-            mujoco.mj_integratePos(robot_model, minus, -dq, 1.0)
-            config.update(plus)
-            e_plus = task.compute_error(config)
-            config.update(minus)
-            e_minus = task.compute_error(config)
-            numeric[:, i] = (e_plus - e_minus) / (2 * eps)
-        config.update(q)
-        np.testing.assert_allclose(jac, numeric, atol=1e-6)
-        assert np.abs(jac).max() > 1e-3  # the camera arm's joints do move the roll
+    checked = 0
+    for _ in range(50):
+        rot = _random_rotation(rng)
+        result = image_roll(rot)
+        if result is None:
+            continue
+        roll, gradient = result
+        assert roll == pytest.approx(np.arctan2(rot[2, 0], rot[2, 1]), abs=1e-12)
+        numeric = np.zeros(3)
+        for axis in range(3):
+            turn = np.zeros(3)
+            turn[axis] = eps
+            plus = image_roll(rotation_from_vector(turn) @ rot)
+            minus = image_roll(rotation_from_vector(-turn) @ rot)
+            assert plus is not None and minus is not None
+            numeric[axis] = (plus[0] - minus[0]) / (2 * eps)
+        np.testing.assert_allclose(gradient, numeric, atol=1e-6)
+        # Only turning about the gaze axis changes the roll.
+        gaze = -rot[:, 2]
+        horizontal = np.cross(gaze, [0.0, 0.0, 1.0])
+        assert abs(gradient @ horizontal) < 1e-9
+        checked += 1
+    assert checked > 40
 
 
-def test_level_task_error_is_the_image_roll(robot_model):
+def test_image_roll_is_undefined_looking_straight_down_and_zero_when_level():
+    down = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # -z along world -z
+    assert image_roll(down) is None
+    level = CAMERA_FORWARD  # looking along world -x, image x horizontal, image y up
+    roll, _ = image_roll(level)
+    assert roll == 0.0
+    upside_down = level @ np.diag([-1.0, -1.0, 1.0])
+    assert abs(image_roll(upside_down)[0]) == pytest.approx(np.pi)
+
+
+def test_mink_level_task_is_the_image_roll_through_the_site_jacobian(robot_model):
     config = mink.Configuration(robot_model)
     task = LevelTask(scene.CAMERA_SITE)
     cam = robot_model.site(scene.CAMERA_SITE).id
-    rng = np.random.default_rng(1)
     q_idx = scene.joint_qpos_indices(robot_model, scene.ROBOT_JOINTS)
+    rng = np.random.default_rng(1)
+    jac_rot = np.zeros((3, robot_model.nv))
     for _ in range(5):
         q = config.q
         q[q_idx] = _random_robot_q(robot_model, rng)
         config.update(q)
-        rot = config.data.site_xmat[cam].reshape(3, 3)
-        roll = np.arctan2(rot[2, 0], rot[2, 1])  # image x and y axes against world up
+        roll, gradient = image_roll(config.data.site_xmat[cam].reshape(3, 3))
+        mujoco.mj_jacSite(robot_model, config.data, None, jac_rot, cam)
         assert task.compute_error(config)[0] == pytest.approx(roll, abs=1e-12)
+        np.testing.assert_allclose(task.compute_jacobian(config)[0], gradient @ jac_rot)
+        assert np.abs(gradient @ jac_rot).max() > 1e-3  # the camera arm's joints move the roll
+        weighted_jacobian, weighted_error, _ = task.compute_qp_residual(config)
+        np.testing.assert_allclose(weighted_error, -task.cost * task.gain * roll)
+        np.testing.assert_allclose(weighted_jacobian, task.cost[:, None] * (gradient @ jac_rot))
 
 
 def test_unknown_backend_and_bad_arguments_are_rejected(robot_model):
@@ -286,3 +310,46 @@ def test_a_tilted_grasp_at_the_floor_keeps_the_fingers_above_it(robot_model, bac
         data.qpos[scene.joint_qpos_indices(robot_model, scene.FINGER_JOINTS)] = 0.0425
         mujoco.mj_kinematics(robot_model, data)
         assert _min_distance(robot_model, data, fingers, floor) > 0.0015  # the IK keeps 0.002
+
+
+def test_the_tcp_tracks_a_target_moving_at_a_quarter_metre_per_second(backend_env):
+    """The servos follow the IK's moving solution: the velocity feed-forward cancels the lag
+    of a position servo, (kv / kp) * speed = 0.1 s * 0.25 m/s = 25 mm without it (measured:
+    about 1.3 mm with it, 23 mm without)."""
+    env = backend_env
+    env.reset(seed=0)
+    start, end = np.array([0.35, -0.15, 0.20]), np.array([0.55, 0.15, 0.20])
+    for _ in range(40):
+        env.step(reduced_action(env, start))
+    steps = 72  # 0.36 m in 1.44 s: 0.25 m/s, the experts' speed
+    lags = []
+    for t in range(steps + 1):
+        target = start + (end - start) * t / steps
+        env.step(reduced_action(env, target))
+        lags.append(np.linalg.norm(env.tcp_pose()[0] - target))
+    lags = np.array(lags[10:])  # once the motion is under way
+    assert lags.max() < 0.004, f"the TCP lags {1e3 * lags.max():.1f} mm behind a moving target"
+
+
+def test_mink_modules_use_only_minks_public_names():
+    """Our mink code imports only names mink exports at its top level (no private names, no
+    submodules), so a mink release that moves its internals cannot break it silently."""
+    import ast
+    from pathlib import Path
+
+    import drift_envs.ik
+
+    folder = Path(drift_envs.ik.__file__).parent
+    used = set()
+    for path in sorted(folder.glob("mink_*.py")):
+        tree = ast.parse(path.read_text())
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("mink"):
+                assert node.module == "mink", f"{path.name} imports from {node.module}"
+                used.update(alias.name for alias in node.names)
+            elif isinstance(node, ast.Attribute) and getattr(node.value, "id", None) == "mink":
+                used.add(node.attr)
+    assert used, "no mink names found: the scan is broken"
+    private = sorted(name for name in used if name.startswith("_"))
+    missing = sorted(name for name in used if not hasattr(mink, name))
+    assert not private and not missing, f"private: {private}, not exported by mink: {missing}"

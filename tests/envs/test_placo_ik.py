@@ -14,7 +14,8 @@ import pytest
 
 from drift_envs import scene
 from drift_envs.ik import IKTargets, make_ik_backend
-from drift_envs.ik.backend import collision_groups
+from drift_envs.ik.collisions import collision_groups, group_pairs
+from drift_envs.ik.image_roll import image_roll
 from drift_envs.ik.pinocchio_mjcf import pinocchio_geometry_names
 from drift_envs.rotations import GRIPPER_DOWN, from_relative_euler
 from drift_envs.tasks.base import READY_POSTURE
@@ -77,7 +78,8 @@ def test_placo_collision_distances_equal_mujoco(robot_model, placo_ik):
     """placo's (coal's) distances on its collision pairs are MuJoCo's, geom for geom: the
     arm pairs as they are, the floor pairs shifted by the floor's offset."""
     arms, floor = collision_groups(robot_model)
-    expected = {(a, b) for g in (arms, floor) for a in g.geoms_a for b in g.geoms_b}
+    expected = {pair for g in (arms, floor) for pair in group_pairs(robot_model, g)}
+    assert len(expected) == len(arms.geoms_a) * len(arms.geoms_b) + len(floor.geoms_a)
     shift = arms.minimum_distance - floor.minimum_distance
     names = pinocchio_geometry_names(robot_model)
     floor_id = robot_model.geom(scene.FLOOR_GEOM).id
@@ -100,6 +102,28 @@ def test_placo_collision_distances_equal_mujoco(robot_model, placo_ik):
             assert d.min_distance == pytest.approx(mujoco_distance + offset, abs=1e-5)
             checked += 1
     assert checked == 20 * len(expected)
+
+
+def test_placo_level_row_is_the_image_roll(robot_model, placo_ik):
+    """placo's level task is the same image-roll formula as mink's: its one masked row is the
+    roll's gradient, and the row's error is the roll."""
+    rng = np.random.default_rng(5)
+    checked = 0
+    for _ in range(8):
+        q = 0.5 * _random_q(robot_model, rng) + 0.5 * READY_POSTURE
+        _pose_placo(placo_ik, q, FINGERS)
+        _, rot = placo_ik.frame_pose(scene.CAMERA_SITE)
+        result = image_roll(rot)
+        if result is None:
+            continue
+        roll, gradient = result
+        placo_ik._roll_level(rot)
+        placo_ik.level_task.update()
+        np.testing.assert_allclose(placo_ik.level_task.mask.R_custom_world[0], gradient)
+        # placo's error is (target - current): the roll back to level, of opposite sign.
+        assert placo_ik.level_task.error()[0] == pytest.approx(-roll, abs=1e-9)
+        checked += 1
+    assert checked >= 5
 
 
 def test_asking_for_placo_without_it_says_how_to_install_it():
@@ -129,9 +153,29 @@ def test_asking_for_placo_without_it_says_how_to_install_it():
         [sys.executable, "-c", script], capture_output=True, text=True, timeout=120
     )
     assert result.returncode == 0, result.stderr
-    assert 'pip install "drift-mvs[placo]"' in result.stdout
-    assert "placo" in result.stdout.split("ERROR:")[1]
+    message = result.stdout.split("ERROR:")[1].split("\n")[0]
+    assert 'pip install "drift-mvs[placo]"' in message
+    assert "placo IK solver" in message and "not installed" in message
+    assert "coal" not in message  # placo's own dependencies are not the user's business
     assert "mink env works" in result.stdout
+
+
+def test_the_placo_backend_runs_without_loading_mink():
+    """A placo env and its expert in a fresh interpreter: mink is never imported."""
+    code = (
+        "import sys, gymnasium as gym, drift_envs\n"
+        "env = gym.make('DriftMVS-PickPlace-v0', obs_type='state', ik_backend='placo')\n"
+        "expert = drift_envs.make_expert(env)\n"
+        "env.reset(seed=0)\n"
+        "for _ in range(5):\n"
+        "    env.step(expert.act())\n"
+        "print('MINK', 'mink' in sys.modules, 'PLACO', 'placo' in sys.modules)\n"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120
+    )
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.split() == ["MINK", "False", "PLACO", "True"]
 
 
 def _camera_axis(data: mujoco.MjData, site: int) -> np.ndarray:

@@ -4,32 +4,17 @@ from __future__ import annotations
 
 import mujoco
 import numpy as np
-from mink import Configuration, Task
-from mink.exceptions import TaskDefinitionError
+from mink import Configuration, Task, TaskDefinitionError
 
-
-def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.array(
-        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
-    )
+from drift_envs.ik.image_roll import image_roll
 
 
 class LevelTask(Task):
-    r"""Drive the image roll of a camera frame to zero (image x horizontal, image y up).
+    """Drive the image roll of a camera frame to zero (image x horizontal, image y up).
 
-    For a frame with rotation :math:`R` (MuJoCo camera convention: image x axis :math:`x =
-    R e_1`, image up axis :math:`y = R e_2`) and the world up vector :math:`u`, the roll is
-
-    .. math:: e(q) = \operatorname{atan2}(s, c), \quad s = x \cdot u, \quad c = y \cdot u.
-
-    It is zero exactly when the image is level and upright, and :math:`\pm\pi` upside down, so
-    (unlike a constraint :math:`x \cdot u = 0`) the upright image is the only stable solution.
-    With :math:`J_\omega` the world-frame rotational Jacobian,
-    :math:`\dot s = \omega \cdot (x \times u)` and :math:`\dot c = \omega \cdot (y \times u)`,
-    hence :math:`J = \frac{c\,(x \times u) - s\,(y \times u)}{s^2 + c^2}^T J_\omega`. Only
-    rotation about the gaze axis changes the roll, so the task composes with a look-at task
-    (rank two) into a full camera orientation. When the camera looks straight along :math:`u`
-    (:math:`s^2 + c^2 \to 0`) the roll is undefined and the task switches itself off.
+    The error is :func:`drift_envs.ik.image_roll.image_roll` of the frame's rotation, its
+    Jacobian the roll's gradient times the frame's rotational Jacobian. When the roll is
+    undefined (the camera looks straight along ``up``) the task switches itself off.
     """
 
     k: int = 1
@@ -84,13 +69,11 @@ class LevelTask(Task):
         else:
             rot = data.xmat[frame_id].reshape(3, 3)
             mujoco.mj_jacBody(model, data, None, jac_rot, frame_id)
-        x_axis, y_axis = rot[:, 0], rot[:, 1]
-        s, c = float(x_axis @ self.up), float(y_axis @ self.up)
-        norm_sq = s * s + c * c
-        if norm_sq < 1e-6:  # gaze along the up axis: roll undefined
+        roll = image_roll(rot, self.up)
+        if roll is None:
             return np.zeros(1), np.zeros((1, model.nv))
-        direction = (c * cross3(x_axis, self.up) - s * cross3(y_axis, self.up)) / norm_sq
-        return np.array([np.arctan2(s, c)]), (direction @ jac_rot)[None, :]
+        angle, gradient = roll
+        return np.array([angle]), (gradient @ jac_rot)[None, :]
 
     def compute_error(self, configuration: Configuration) -> np.ndarray:
         return self._error_and_jacobian(configuration)[0]
@@ -101,4 +84,11 @@ class LevelTask(Task):
     def compute_qp_residual(
         self, configuration: Configuration
     ) -> tuple[np.ndarray, np.ndarray, float]:
-        return self._weighted_residual(*self._error_and_jacobian(configuration))
+        """The residual in mink's convention (``BaseTask.compute_qp_residual``): the
+        cost-weighted Jacobian, the cost-weighted error ``cost * (-gain * e)`` and the
+        Levenberg-Marquardt term, from one evaluation of the roll."""
+        error, jacobian = self._error_and_jacobian(configuration)
+        weighted_error = self.cost * (-self.gain * error)
+        weighted_jacobian = self.cost[:, None] * jacobian
+        mu = self.lm_damping * float(weighted_error @ weighted_error)
+        return weighted_jacobian, weighted_error, mu
