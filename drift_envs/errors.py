@@ -15,6 +15,13 @@ class InvalidArgumentError(DriftEnvError, ValueError):
     """A constructor keyword or function argument has an unusable value."""
 
 
+class UnknownKeywordError(InvalidArgumentError, TypeError):
+    """An environment was given a keyword argument it does not take (``gym.make(id, foo=1)``).
+
+    A ``TypeError`` as well, like any unexpected keyword argument in Python.
+    """
+
+
 class InvalidActionError(DriftEnvError, ValueError):
     """An action passed to ``step`` has the wrong shape or type, or is not finite."""
 
@@ -29,6 +36,11 @@ class SimulationUnstableError(DriftEnvError, RuntimeError):
     The environment is left as it was when the problem was detected and refuses further
     steps until ``reset`` is called: nothing is reset silently.
     """
+
+
+class RenderingUnavailableError(DriftEnvError, RuntimeError):
+    """MuJoCo cannot render here: it loaded an OpenGL backend that needs a display, on a
+    machine without one (typically: ``mujoco`` imported before ``drift_envs``)."""
 
 
 class AssetNotFoundError(DriftEnvError, FileNotFoundError):

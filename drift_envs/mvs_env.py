@@ -1,15 +1,17 @@
 """The task-agnostic MVS environment: two xArm7 arms on rails, a gripper and a camera.
 
-A :class:`drift_envs.tasks.base.Task` supplies the scene content, reset sampling, success,
-``environment_state`` and the expert; this class owns the simulation, the IK, the action and
-observation spaces, rendering and error handling. The task environments (for example
+A :class:`drift_envs.tasks.base.Task` supplies the scene content, reset sampling, success and
+``environment_state``; an :class:`drift_envs.action_spaces.ActionSpace` turns actions into
+servo targets; this class owns the simulation, the IK, the observation space, rendering and
+error handling. The task environments (for example
 :class:`drift_envs.tasks.pick_place.PickPlaceEnv`) document the spaces in Gymnasium's table
 style.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import inspect
+from collections.abc import Mapping, Sequence
 from typing import Any, ClassVar
 
 import gymnasium as gym
@@ -18,28 +20,24 @@ import numpy as np
 from gymnasium import spaces
 
 from drift_envs import scene
+from drift_envs.action_spaces import ACTION_SPACES, ActionSpace, make_action_space
+from drift_envs.arguments import check_choice, check_keywords, check_positive_int
 from drift_envs.errors import InvalidActionError, InvalidArgumentError, SimulationUnstableError
-from drift_envs.ik import IKTargets, make_ik_backend
-from drift_envs.rendering import CameraView, prepare_model_for_rendering
-from drift_envs.rotations import CAMERA_FORWARD, GRIPPER_DOWN, from_relative_euler, relative_euler
-from drift_envs.spaces import ACTION_LAYOUTS, AGENT_POS, ActionLayout
+from drift_envs.ik import IK_BACKENDS, make_ik_backend
+from drift_envs.rendering import (
+    QUALITIES,
+    CameraView,
+    ensure_offscreen_size,
+    prepare_model_for_rendering,
+)
+from drift_envs.rotations import GRIPPER_DOWN, relative_euler
+from drift_envs.spaces import AGENT_POS, ActionLayout
 from drift_envs.tasks.base import Task
 
 OBS_TYPES = ("pixels_agent_pos", "pixels", "state")
 REWARD_TYPES = ("sparse", "dense")
 CONTROL_SUBSTEPS = 20  # 1 ms physics steps per 50 Hz control step
-
-
-def _check_positive_int(name: str, value: Any) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise InvalidArgumentError(f"{name} must be a positive integer, got {value!r}")
-    return int(value)
-
-
-def _check_choice(name: str, value: Any, choices: Sequence[str]) -> str:
-    if value not in choices:
-        raise InvalidArgumentError(f"{name} must be one of {tuple(choices)}, got {value!r}")
-    return value
+START_SETTLE_STEPS = 400  # IK steps to settle the start pose, once per env
 
 
 class MVSEnv(gym.Env[dict, np.ndarray]):
@@ -66,45 +64,85 @@ class MVSEnv(gym.Env[dict, np.ndarray]):
         if not isinstance(task, Task):
             raise InvalidArgumentError(f"task must be a drift_envs Task, got {type(task).__name__}")
         self.task = task
-        self.obs_type = _check_choice("obs_type", obs_type, OBS_TYPES)
-        # Heights are bounded relative to the rails' base (a counter task raises them).
-        rail_height = task.layout.rail_height
-        self.action_layout: ActionLayout = ACTION_LAYOUTS[
-            _check_choice("action_space", action_space, tuple(ACTION_LAYOUTS))
-        ].raised(rail_height)
-        self.agent_pos_layout: ActionLayout = AGENT_POS.raised(rail_height)
-        self.width = _check_positive_int("width", width)
-        self.height = _check_positive_int("height", height)
-        self.render_width = _check_positive_int("render_width", render_width)
-        self.render_height = _check_positive_int("render_height", render_height)
+        self.obs_type = check_choice("obs_type", obs_type, OBS_TYPES)
+        check_choice("action_space", action_space, tuple(ACTION_SPACES))
+        self.width = check_positive_int("width", width)
+        self.height = check_positive_int("height", height)
+        self.render_width = check_positive_int("render_width", render_width)
+        self.render_height = check_positive_int("render_height", render_height)
         if render_mode is not None:
-            _check_choice("render_mode", render_mode, self.metadata["render_modes"])
+            check_choice("render_mode", render_mode, self.metadata["render_modes"])
         self.render_mode = render_mode
-        self.reward_type = _check_choice("reward_type", reward_type, REWARD_TYPES)
+        self.render_quality = check_choice("render_quality", render_quality, QUALITIES)
+        self.reward_type = check_choice("reward_type", reward_type, REWARD_TYPES)
+        self.ik_backend_name = check_choice("ik_backend", ik_backend, IK_BACKENDS)
+        self.look_at_offset = np.asarray(look_at_offset, dtype=float)
 
-        # Two models from one spec: the simulation model, and the robot model for the IK
-        # (the same without the task's movable objects).
-        spec = scene.build_spec(task.scene_xml, task.layout)
+        self._build_models()
+        # Heights are bounded relative to the rails' base (a counter task raises them).
+        rail_height = task.rails.rail_height
+        self.actions: ActionSpace = make_action_space(action_space, self.model, rail_height)
+        self.agent_pos_layout: ActionLayout = AGENT_POS.raised(rail_height)
+        self._build_ik(look_at_offset)
+        self._index_model()
+        self.action_space = spaces.Box(-1.0, 1.0, (self.actions.dim,), np.float32)
+        self.observation_space = self._make_observation_space()
+
+        prepare_model_for_rendering(
+            self.model,
+            render_quality,
+            [(self.width, self.height), (self.render_width, self.render_height)],
+        )
+        # Renderers (each with its own OpenGL context) are made on first use, in the process
+        # that renders: an env built in a parent and used in a forked worker (Gymnasium's
+        # async vector env) must not inherit a context.
+        self._views: dict[tuple[str, int, int], CameraView] = {}
+
+        self._warnings = np.zeros(mujoco.mjtWarning.mjNWARNING.value, dtype=np.int64)
+        self._broken: str | None = None
+
+    @classmethod
+    def keywords(cls) -> tuple[str, ...]:
+        """The keyword arguments the environment takes (those of ``gym.make(id, ...)``)."""
+        parameters = inspect.signature(MVSEnv.__init__).parameters.values()
+        return tuple(sorted(p.name for p in parameters if p.kind is p.KEYWORD_ONLY))
+
+    @classmethod
+    def check_keywords(cls, kwargs: Mapping[str, Any]) -> dict[str, Any]:
+        """``kwargs`` as a dict, or :class:`drift_envs.errors.UnknownKeywordError` naming the
+        keywords that are not ours and listing the valid ones."""
+        return check_keywords(cls.__name__, kwargs, cls.keywords())
+
+    # ------------------------------------------------------------------------ building
+
+    def _build_models(self) -> None:
+        """Two models from one spec: the simulation model, and the robot model for the IK
+        (the same without the task's movable objects)."""
+        task = self.task
+        spec = scene.build_spec(task.scene_xml, task.rails)
         self.model = spec.compile()
         self.robot_model = scene.robot_spec(spec, task.ik_excluded_bodies).compile()
         self.data = mujoco.MjData(self.model)
         task.bind(self.model)
         self.control_dt = CONTROL_SUBSTEPS * self.model.opt.timestep
 
-        self.ik_backend_name = ik_backend
-        self.look_at_offset = np.asarray(look_at_offset, dtype=float)
+    def _build_ik(self, look_at_offset: Sequence[float]) -> None:
+        """The IK, and the start pose it settles into (once per env)."""
+        task = self.task
         self.ik = make_ik_backend(
-            ik_backend,
+            self.ik_backend_name,
             self.robot_model,
             posture=task.posture,
             look_at_offset=look_at_offset,
             dt=self.control_dt,
         )
-        self.start_q = self.ik.settle(task.start_targets(), steps=400)
+        start = task.start_targets()
+        self.start_q = self.ik.settle(start, steps=START_SETTLE_STEPS)
         # From here on the posture task keeps the arms near their start shape.
         self.ik.set_posture(self.start_q)
-        self.start_opening = float(task.start_targets().opening)
+        self.start_opening = float(start.opening)
 
+    def _index_model(self) -> None:
         m = self.model
         self._q_idx = scene.joint_qpos_indices(m, scene.ROBOT_JOINTS)
         self._robot_act = scene.joint_actuator_indices(m, scene.ROBOT_JOINTS)
@@ -115,23 +153,10 @@ class MVSEnv(gym.Env[dict, np.ndarray]):
         self._tcp = m.site(scene.TCP_SITE).id
         self._camera_site = m.site(scene.CAMERA_SITE).id
 
-        self.action_space = spaces.Box(-1.0, 1.0, (self.action_layout.dim,), np.float32)
-        self.observation_space = self._make_observation_space()
-
-        prepare_model_for_rendering(
-            m,
-            render_quality,
-            [(self.width, self.height), (self.render_width, self.render_height)],
-        )
-        self.render_quality = render_quality
-        # Renderers (each with its own OpenGL context) are made on first use, in the process
-        # that renders: an env built in a parent and used in a forked worker (Gymnasium's
-        # async vector env) must not inherit a context.
-        self._viewpoint: CameraView | None = None
-        self._overview: CameraView | None = None
-
-        self._warnings = np.zeros(mujoco.mjtWarning.mjNWARNING.value, dtype=np.int64)
-        self._broken: str | None = None
+    @property
+    def action_layout(self) -> ActionLayout:
+        """Names and physical bounds of the action's dimensions (``actions.layout``)."""
+        return self.actions.layout
 
     # ----------------------------------------------------------------------------- spaces
 
@@ -223,23 +248,26 @@ class MVSEnv(gym.Env[dict, np.ndarray]):
         if self.render_mode is None:
             gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array'")
             return None
-        if self._overview is None:
-            self._overview = CameraView(
-                self.model,
-                scene.OVERVIEW_CAMERA,
-                self.render_width,
-                self.render_height,
-                self.render_quality,
-            )
-        return self._overview.render(self.data)
+        return self.render_camera(scene.OVERVIEW_CAMERA, self.render_width, self.render_height)
 
     def render_viewpoint(self) -> np.ndarray:
         """The arm camera's image of the current state, width x height (the pixel obs)."""
-        if self._viewpoint is None:
-            self._viewpoint = CameraView(
-                self.model, scene.CAMERA_NAME, self.width, self.height, self.render_quality
-            )
-        return self._viewpoint.render(self.data)
+        return self.render_camera(scene.CAMERA_NAME, self.width, self.height)
+
+    def render_camera(self, camera: str, width: int, height: int) -> np.ndarray:
+        """Any camera of the scene (``"overview"``, ``"viewpoint"``) at any size, uint8
+        (height, width, 3), whatever ``render_mode`` is; one renderer per camera and size,
+        made on first use."""
+        view = self._views.get((camera, width, height))
+        if view is None:
+            cameras = [self.model.camera(i).name for i in range(self.model.ncam)]
+            check_choice("camera", camera, cameras)
+            width = check_positive_int("width", width)
+            height = check_positive_int("height", height)
+            ensure_offscreen_size(self.model, width, height)
+            view = CameraView(self.model, camera, width, height, self.render_quality)
+            self._views[camera, width, height] = view
+        return view.render(self.data)
 
     def state_observation(self) -> dict[str, np.ndarray]:
         """``agent_pos`` and ``environment_state`` of the current state (whatever ``obs_type``
@@ -257,14 +285,13 @@ class MVSEnv(gym.Env[dict, np.ndarray]):
     def __getstate__(self) -> dict[str, Any]:
         # Renderers hold OpenGL contexts, which do not pickle; a copy makes its own on first use.
         state = self.__dict__.copy()
-        state["_viewpoint"] = state["_overview"] = None
+        state["_views"] = {}
         return state
 
     def close(self) -> None:
-        for view in (self._viewpoint, self._overview):
-            if view is not None:
-                view.close()
-        self._viewpoint = self._overview = None
+        for view in self._views.values():
+            view.close()
+        self._views.clear()
 
     # --------------------------------------------------------------------------- inside
 
@@ -291,44 +318,17 @@ class MVSEnv(gym.Env[dict, np.ndarray]):
             raise InvalidActionError(f"action has non-finite entries: {', '.join(names)}")
         return np.clip(arr, -1.0, 1.0)
 
-    def command_targets(self, physical: np.ndarray) -> IKTargets:
-        """IK targets for an end-effector action in physical units (reduced_ee or ee)."""
-        if self.action_layout.name == "reduced_ee":
-            tcp_pos, euler, cam_pos, opening = (
-                physical[:3],
-                physical[3:6],
-                physical[6:9],
-                physical[9],
-            )
-            cam_rot = None
-        else:
-            tcp_pos, euler, cam_pos = physical[:3], physical[3:6], physical[6:9]
-            cam_rot = from_relative_euler(physical[9:12], CAMERA_FORWARD)
-            opening = physical[12]
-        return IKTargets(
-            tcp_pos=tcp_pos,
-            tcp_rot=from_relative_euler(euler, GRIPPER_DOWN),
-            camera_pos=cam_pos,
-            camera_rot=cam_rot,
-            opening=float(opening),
-        )
-
     def _apply(self, physical: np.ndarray) -> None:
-        """Turn a physical action into servo targets (via the IK for end-effector spaces)."""
-        d = self.data
-        if self.action_layout.name == "joint":
-            q, opening = physical[:-1], physical[-1]
-            d.ctrl[self._robot_act] = q
-        else:
-            targets = self.command_targets(physical)
-            q_before = self.ik.q
-            q, opening = self.ik.solve(targets), targets.opening
+        """Send the servos the targets of a physical action (:mod:`drift_envs.action_spaces`)."""
+        servo = self.actions.servo_targets(physical, self.ik)
+        q = servo.q
+        if servo.velocity is not None:
             # Velocity feed-forward: a position servo's damping term -kv * qdot drags it
             # (kv / kp) * velocity behind a moving target; shifting the target by that amount
             # makes the servo a PD controller tracking the IK's position *and* velocity.
-            velocity = (q - q_before) / self.control_dt
-            d.ctrl[self._robot_act] = q + self._servo_lead * velocity
-        d.ctrl[self._finger_act] = 0.5 * opening
+            q = q + self._servo_lead * servo.velocity
+        self.data.ctrl[self._robot_act] = q
+        self.data.ctrl[self._finger_act] = 0.5 * servo.opening
 
     def _check_simulation(self) -> None:
         """Raise on any new MuJoCo warning or non-finite state; never reset silently."""

@@ -12,6 +12,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from drift_envs._headless import check_can_render
 from drift_envs.errors import InvalidArgumentError
 
 QUALITIES = ("fast", "pretty")
@@ -31,10 +32,17 @@ def prepare_model_for_rendering(
     model.vis.quality.numstacks = 8 if fast else 16
 
 
+def ensure_offscreen_size(model: mujoco.MjModel, width: int, height: int) -> None:
+    """Enlarge the offscreen buffer, if needed, for a renderer made after this call."""
+    model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
+    model.vis.global_.offheight = max(model.vis.global_.offheight, height)
+
+
 class CameraView:
     """Renders ``camera`` at ``width`` x ``height`` into a fresh uint8 (H, W, 3) array."""
 
     def __init__(self, model: mujoco.MjModel, camera: str, width: int, height: int, quality: str):
+        check_can_render(mujoco)  # a clear error rather than GLFW's, see drift_envs._headless
         self._renderer = mujoco.Renderer(model, height=height, width=width)
         self._camera = model.camera(camera).id
         fast = quality == "fast"

@@ -49,7 +49,7 @@ WORLD_BIT, GRIPPER_BIT, CAMERA_BIT, OBJECT_BIT = 1, 2, 4, 8
 
 
 @dataclass(frozen=True)
-class Layout:
+class RailPlacement:
     """Where the rails stand. Both rails run along world y.
 
     Attributes:
@@ -90,16 +90,16 @@ def _add_arm(
     _set_collision_bits(spec.body(role + "link_base"), *bits)
 
 
-def build_spec(scene_file: str, layout: Layout = Layout()) -> mujoco.MjSpec:
+def build_spec(scene_file: str, rails: RailPlacement = RailPlacement()) -> mujoco.MjSpec:
     """A task's scene file (which includes ``scene.xml``, the room) with both rails and arms."""
     spec = mujoco.MjSpec.from_file(str(asset_path(scene_file)))
-    z = layout.rail_height
+    z = rails.rail_height
     _add_arm(
-        spec, GRIPPER_ARM, "gripper.xml", [layout.gripper_rail_x, 0.0, z], 0.0,
+        spec, GRIPPER_ARM, "gripper.xml", [rails.gripper_rail_x, 0.0, z], 0.0,
         (GRIPPER_BIT, CAMERA_BIT),
     )  # fmt: skip
     _add_arm(
-        spec, CAMERA_ARM, "camera_mount.xml", [layout.camera_rail_x, 0.0, z], np.pi,
+        spec, CAMERA_ARM, "camera_mount.xml", [rails.camera_rail_x, 0.0, z], np.pi,
         (CAMERA_BIT, GRIPPER_BIT),
     )  # fmt: skip
     spec.camera(CAMERA_ARM + CAMERA_NAME).name = CAMERA_NAME

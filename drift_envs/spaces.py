@@ -1,25 +1,29 @@
-"""The three action spaces and the ``agent_pos`` layout, normalised to [-1, 1].
+"""The layouts of the action spaces and of ``agent_pos``: names and bounds, normalised to [-1, 1].
 
 Each dimension maps linearly from [-1, 1] to a fixed physical interval ``[low, high]``:
 ``physical = low + (a + 1) / 2 * (high - low)``. Positions are in metres in the world frame,
 angles in radians (see :mod:`drift_envs.rotations` for the Euler convention), the opening in
-metres between the finger pads.
+metres between the finger pads. The end-effector bounds are fixed boxes around the workspace;
+the joint bounds are read from the simulated model (``xarm7.xml``, ``rail.xml``). What an
+action *does* is in :mod:`drift_envs.action_spaces`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import mujoco
 import numpy as np
 
-from drift_envs.scene import ARM_JOINTS, OPENING_RANGE
+from drift_envs import scene
+from drift_envs.scene import OPENING_RANGE
 
 PI = float(np.pi)
 
 
 @dataclass(frozen=True)
 class ActionLayout:
-    """Names and physical bounds of the dimensions of one action space."""
+    """Names and physical bounds of the dimensions of one action space (or of ``agent_pos``)."""
 
     name: str
     labels: tuple[str, ...]
@@ -64,26 +68,33 @@ _TCP_EULER = [("tcp_roll", -PI, PI), ("tcp_pitch", -PI, PI), ("tcp_yaw", -PI, PI
 _CAMERA = [("camera_x", 0.35, 1.1), ("camera_y", -0.6, 0.6), ("camera_z", 0.15, 0.9)]
 _CAMERA_EULER = [("camera_roll", -PI, PI), ("camera_pitch", -PI, PI), ("camera_yaw", -PI, PI)]
 _OPENING = [("opening", *OPENING_RANGE)]
-_RAILS = [("gripper_rail", -0.37, 0.37), ("camera_rail", -0.37, 0.37)]
-# Arm joint bounds: the xArm7 ranges, with the +-2 pi joints (1, 3, 5, 7) narrowed to +-pi so
-# that one unit of action is not a full turn.
-_JOINT_RANGES = {
-    "joint1": (-PI, PI),
-    "joint2": (-2.059, 2.0944),
-    "joint3": (-PI, PI),
-    "joint4": (-0.19198, 3.927),
-    "joint5": (-PI, PI),
-    "joint6": (-1.69297, 3.14159),
-    "joint7": (-PI, PI),
-}
-_ARMS = [
-    (f"{arm}_{j}", *_JOINT_RANGES[j]) for arm in ("gripper_arm", "camera_arm") for j in ARM_JOINTS
-]
 
 REDUCED_EE = _layout("reduced_ee", _TCP + _TCP_EULER + _CAMERA + _OPENING)
 EE = _layout("ee", _TCP + _TCP_EULER + _CAMERA + _CAMERA_EULER + _OPENING)
-JOINT = _layout("joint", _RAILS + _ARMS + _OPENING)
-ACTION_LAYOUTS = {layout.name: layout for layout in (REDUCED_EE, EE, JOINT)}
 
 # agent_pos has the reduced action's layout, measured, normalised with the same bounds.
 AGENT_POS = REDUCED_EE
+
+# The joint space's labels, in the order of scene.ROBOT_JOINTS (then the opening).
+JOINT_LABELS = (
+    "gripper_rail",
+    "camera_rail",
+    *(f"{arm}_{joint}" for arm in ("gripper_arm", "camera_arm") for joint in scene.ARM_JOINTS),
+)
+
+
+def joint_layout(model: mujoco.MjModel) -> ActionLayout:
+    """The joint space's layout: both rails, both arms' joints 1-7 and the opening, with the
+    joint ranges of ``model`` (the xArm7's from ``xarm7.xml``, the rails' from ``rail.xml``).
+
+    A joint that turns more than a full turn (the xArm7's joints 1, 3, 5 and 7, +-2 pi) is
+    narrowed to +-pi, so that one unit of action is not a full turn.
+    """
+    ranges = scene.joint_ranges(model, scene.ROBOT_JOINTS)
+    full_turn = ranges[:, 1] - ranges[:, 0] > 2 * PI
+    ranges[full_turn] = (-PI, PI)
+    rows = [
+        (label, float(low), float(high))
+        for label, (low, high) in zip(JOINT_LABELS, ranges, strict=True)
+    ]
+    return _layout("joint", rows + _OPENING)

@@ -4,7 +4,7 @@
     python examples/demo.py --episodes 5 --pretty
 
 The video shows the fixed ``overview`` camera next to the arm camera's ``viewpoint`` image
-(the policy's observation, scaled up).
+(the policy's observation, scaled up), each labelled.
 """
 
 from __future__ import annotations
@@ -42,11 +42,9 @@ def parse_args(argv: list[str] | None = None) -> Args:
 
 
 def main(args: Args) -> list[bool]:
+    # EpisodeVideo renders the overview camera itself (480 x 360), so no render_mode is needed.
     env = gym.make(
         "DriftMVS-PickPlace-v0",
-        render_mode="rgb_array",
-        render_width=480,
-        render_height=360,
         width=120,
         height=90,
         render_quality="pretty" if args.pretty else "fast",

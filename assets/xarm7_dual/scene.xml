@@ -26,6 +26,7 @@
            diffuse="0.6 0.6 0.6"/>
     <geom name="floor" type="plane" size="3 3 0.05" material="floor" contype="1" conaffinity="14"
           condim="3" friction="0.8 0.005 0.0001"/>
-    <camera name="overview" pos="0.45 -1.35 1.0" xyaxes="1 0 0 0 0.62 0.78" fovy="50"/>
+    <camera name="overview" pos="0.40 -1.05 0.95" fovy="45"
+            xyaxes="0.98252 -0.18616 0 0.10814 0.57072 0.81399"/>
   </worldbody>
 </mujoco>

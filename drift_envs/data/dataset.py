@@ -45,14 +45,15 @@ from typing import Any
 import numpy as np
 
 from drift_envs.data.episode import Episode
-from drift_envs.errors import DatasetError, InvalidArgumentError
+from drift_envs.errors import DatasetError, InvalidArgumentError, MissingDependencyError
 
 try:
     import zarr
     from zarr.storage import LocalStore
-except ImportError as exc:  # pragma: no cover - depends on the installed extras
-    raise ImportError(
-        "drift_envs.data needs zarr>=3 (the 'data' extra): pip install 'drift-mvs[data]'"
+except ImportError as exc:  # the optional extra is not installed (the cause is chained)
+    raise MissingDependencyError(
+        "drift_envs.data (demonstration datasets) needs zarr 3, which is not installed; "
+        'install the extra "data" with: pip install "drift-mvs[data]"'
     ) from exc
 
 FORMAT = "drift-episodes"

@@ -2,12 +2,21 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
-from drift_envs import scene
-from drift_envs.experts.base import ScriptedExpert
+from drift_envs.experts.base import (
+    CLOSED,
+    FINE_SPEED,
+    OPEN,
+    OPEN_ENOUGH,
+    RESYNC_ANGLE,
+    SPEED,
+    TURN_SPEED,
+    Move,
+    ScriptedExpert,
+)
 from drift_envs.rotations import (
     GRIPPER_DOWN,
     relative_euler,
@@ -20,48 +29,40 @@ from drift_envs.tasks.microwave import COUNTER_HEIGHT, OVEN_TOP
 if TYPE_CHECKING:
     from drift_envs.tasks.microwave import MicrowaveTask
 
-OPEN = scene.OPENING_RANGE[1]
-CLOSED = 0.0
-SPEED = 0.005  # m per control step (0.25 m/s)
-FINE_SPEED = 0.003  # m per step near the handle
-TURN_SPEED = 0.05  # rad per step (2.5 rad/s)
 APPROACH = 0.10  # m: the pre-grasp point, in front of the bar along the grasp frame's -z
 FRONT = -0.08  # m: grasp-frame z below which nothing of the oven or door is ahead
 HANDLE_STANDOFF = 0.045  # m: the door's face lies this far behind the bar's axis
 CORRIDOR = 0.012  # m: lateral tolerance of the straight approach to the bar
 AT_GRASP = 0.006  # m: close the fingers this near the grasp point
 ALIGNED = np.radians(8.0)  # orientation error allowed on the approach
-CLOSE_STEPS = 12  # steps the fingers get to close before a grasp is judged to have failed
 PULL_LEAD = 0.08  # rad: the handle pose aimed at, this far ahead of the door's angle
 ABOVE = OVEN_TOP + 0.11  # m above the counter: the TCP clears the oven's top
 OVEN_HALF_WIDTH = 0.25  # m (x), and the depth the door may swing out to, for routing
 SIDE_MARGIN = 0.05  # m: clear of the oven's side walls (the hand is about 0.06 m wide)
-# A viewpoint above the oven's front right: it sees the handle, the hand and the door's edge.
-CAMERA_POS = np.array([0.75, -0.35, COUNTER_HEIGHT + 0.50])
 
 
 class MicrowaveExpert(ScriptedExpert):
     """Grasp the handle bar from the front, close, pull the handle along its arc.
 
-    Every :meth:`act` reads the door's angle, the handle's grasp frame, the TCP and the
-    finger contacts, and picks the phase from them: pull while both pads hold the bar;
-    otherwise open the fingers, get in front of the door (out from beside, over the top or
+    The phases of :class:`drift_envs.experts.base.ScriptedExpert` on the handle bar: hold =
+    pull the grasp point round the hinge, aiming :data:`PULL_LEAD` ahead of the door's angle;
+    approach = open the fingers, get in front of the door (out from beside, over the top or
     straight back, whichever is clear), turn to face the bar, move to a point 0.1 m in front
-    of it, straight in, and close. So it takes over from any state: door ajar or half open,
-    gripper anywhere, turned any way, closed or holding the bar. Its only memory is the last
-    commanded pose (moved at bounded speed) and a count of how long the fingers have been
-    closing.
+    of it, straight in. A failed grasp approaches again. It acts from any state: door ajar or
+    half open, gripper anywhere, turned any way, closed or holding the bar.
     """
 
     task: MicrowaveTask
+    #: A viewpoint above the oven's front right: it sees the handle, the hand and the door.
+    camera_goal: ClassVar[np.ndarray] = np.array([0.75, -0.35, COUNTER_HEIGHT + 0.50])
 
     def reset(self) -> None:
         super().reset()
         self._rot: np.ndarray | None = None  # commanded TCP orientation
 
-    def holding(self) -> bool:
-        """Both finger pads touch the handle bar."""
-        return self._contacts.both(self.task.handle_geom)
+    @property
+    def object_geom(self) -> int:
+        return self.task.handle_geom
 
     def handle_frame_at(self, opening: float) -> tuple[np.ndarray, np.ndarray]:
         """The handle's grasp frame were the door opened by ``opening`` rad."""
@@ -71,56 +72,55 @@ class MicrowaveExpert(ScriptedExpert):
         hinge = self.task.hinge_point(data)
         return hinge + turn @ (pos - hinge), turn @ rot
 
-    # ------------------------------------------------------------------------- policy
+    # ------------------------------------------------------------------- orientation
 
-    def act(self) -> np.ndarray:
-        env = self.env
-        tcp, tcp_rot = env.tcp_pose()
-        self._take_over(tcp)
-        if self._rot is None or rotation_angle(self._rot, tcp_rot) > 0.3:
+    def _resync_orientation(self, tcp_rot: np.ndarray) -> None:
+        if self._rot is None or rotation_angle(self._rot, tcp_rot) > RESYNC_ANGLE:
             self._rot = tcp_rot
 
-        if self.holding():
-            self._closing = 0
-            goal, goal_rot = self.handle_frame_at(self.task.door_opening(env.data) + PULL_LEAD)
-            opening, speed = CLOSED, SPEED
-        else:
-            goal, goal_rot, opening, speed = self._reach(tcp, tcp_rot)
+    def _turn(self, orientation: np.ndarray) -> np.ndarray:
+        assert self._rot is not None
+        self._rot = rotate_towards(self._rot, orientation, TURN_SPEED)
+        return relative_euler(self._rot, GRIPPER_DOWN)
 
-        self._rot = rotate_towards(self._rot, goal_rot, TURN_SPEED)
-        euler = relative_euler(self._rot, GRIPPER_DOWN)
-        return self._command(goal, speed, euler, CAMERA_POS, SPEED, opening)
+    # ------------------------------------------------------------------------- moves
 
-    def _reach(
-        self, tcp: np.ndarray, tcp_rot: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, float, float]:
-        """Not holding the bar: open, get in front of the door, line up, go in, close."""
-        env, task = self.env, self.task
-        grasp, grasp_rot = task.handle_frame(env.data)
-        local = grasp_rot.T @ (tcp - grasp)  # x up, y along the bar, z into the door
+    def _grasp_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.task.handle_frame(self.env.data)
+
+    def _local(self, tcp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The grasp frame (position, rotation) and the TCP in it: x up, y along the bar,
+        z into the door."""
+        grasp, grasp_rot = self.task.handle_frame(self.env.data)
+        return grasp, grasp_rot, grasp_rot.T @ (tcp - grasp)
+
+    def _at_grasp(self, tcp: np.ndarray, tcp_rot: np.ndarray) -> bool:
+        _, grasp_rot, local = self._local(tcp)
         aligned = rotation_angle(tcp_rot, grasp_rot) < ALIGNED
-        at_grasp = aligned and np.linalg.norm(local) < AT_GRASP
+        return bool(aligned and np.linalg.norm(local) < AT_GRASP)
 
-        if self._closing > 0 or (at_grasp and env.opening() > 0.9 * OPEN):
-            # Close on the bar; give the fingers a few steps before judging the grasp.
-            self._closing += 1
-            if self._closing <= CLOSE_STEPS:
-                return grasp, grasp_rot, CLOSED, FINE_SPEED
-            self._closing = 0  # no grasp: open and back off to the pre-grasp point
+    def _hold(self, tcp: np.ndarray, tcp_rot: np.ndarray) -> Move:
+        goal, goal_rot = self.handle_frame_at(self.task.door_opening(self.env.data) + PULL_LEAD)
+        return Move(goal, goal_rot, CLOSED, SPEED)
+
+    def _approach(self, tcp: np.ndarray, tcp_rot: np.ndarray) -> Move:
+        """Not holding the bar: open, get in front of the door, line up, go in."""
+        grasp, grasp_rot, local = self._local(tcp)
+        aligned = rotation_angle(tcp_rot, grasp_rot) < ALIGNED
         pre_grasp = grasp - APPROACH * grasp_rot[:, 2]
         # Open while moving: fingers pressed against something may take a while to open.
         in_corridor = (
-            env.opening() > 0.9 * OPEN
+            self.env.opening() > OPEN_ENOUGH
             and aligned
             and np.hypot(local[0], local[1]) < CORRIDOR
             and -APPROACH - 0.01 < local[2] < 0.01
         )
         if in_corridor:
-            return grasp, grasp_rot, OPEN, FINE_SPEED
+            return Move(grasp, grasp_rot, OPEN, FINE_SPEED)
         if local[2] < FRONT:  # nothing ahead: line up in front of the bar
             near = np.linalg.norm(tcp - pre_grasp) < 0.03
-            return pre_grasp, grasp_rot, OPEN, FINE_SPEED if near else SPEED
-        return self._way_out(tcp, local, grasp_rot, pre_grasp), grasp_rot, OPEN, SPEED
+            return Move(pre_grasp, grasp_rot, OPEN, FINE_SPEED if near else SPEED)
+        return Move(self._way_out(tcp, local, grasp_rot, pre_grasp), grasp_rot, OPEN, SPEED)
 
     def _way_out(
         self, tcp: np.ndarray, local: np.ndarray, grasp_rot: np.ndarray, pre_grasp: np.ndarray

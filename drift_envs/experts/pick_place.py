@@ -1,29 +1,37 @@
-"""Scripted pick-and-place expert: a closed-loop state machine on the simulator's state."""
+"""Scripted pick-and-place expert: the grasp state machine on the cube."""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
-from drift_envs import scene
-from drift_envs.experts.base import ScriptedExpert
+from drift_envs.experts.base import (
+    CLOSED,
+    FINE_SPEED,
+    OPEN,
+    OPEN_ENOUGH,
+    RESYNC_ANGLE,
+    SPEED,
+    TURN_SPEED,
+    Move,
+    ScriptedExpert,
+)
 from drift_envs.tasks.pick_place import CUBE_HALF
 
 if TYPE_CHECKING:
     from drift_envs.tasks.pick_place import PickPlaceTask
 
-OPEN = scene.OPENING_RANGE[1]
-CLOSED = 0.0
 HOVER_HEIGHT = 0.10  # TCP height above the floor while moving over the cube
 CARRY_HEIGHT = 0.12  # cube centre height while carrying
-SPEED = 0.005  # m per control step (0.25 m/s)
-FINE_SPEED = 0.003  # m per step close to the cube
-YAW_SPEED = 0.05  # rad per step
 ALIGN_XY = 0.006  # m: horizontal alignment before descending or placing
 ALIGN_YAW = np.radians(4.0)
-CLOSE_STEPS = 12  # steps the fingers get to close before a grasp is judged to have failed
-CAMERA_POS = np.array([0.80, -0.25, 0.45])  # a viewpoint that sees the floor around the target
+AT_GRASP_XY = 0.01  # m: close the fingers this near the cube's centre, horizontally
+AT_GRASP_Z = 0.006  # m: and vertically
+
+
+def _wrap_angle(angle: float) -> float:
+    return float((angle + np.pi) % (2 * np.pi) - np.pi)
 
 
 def _wrap_quarter(angle: float) -> float:
@@ -44,49 +52,63 @@ def _cube_yaw(quat: np.ndarray) -> float:
 class PickPlaceExpert(ScriptedExpert):
     """Grasp the cube from above, carry it over the target, lower it and let go.
 
-    Each :meth:`act` reads the cube, the TCP and the finger contacts from the simulator and
-    picks the phase from them (carry if both pads touch the cube, otherwise approach, descend
-    and close), so it can take over from any state: cube already grasped, dropped somewhere,
-    gripper far away or closed. The only memory is the last commanded target (to move it at a
-    bounded speed) and a short count of how long the fingers have been closing.
+    The phases of :class:`drift_envs.experts.base.ScriptedExpert` on the cube: hold = carry
+    (lift, move over the target, lower, open); approach = open if closed on nothing, rise
+    before moving sideways, hover over the cube turned to its yaw, descend; a failed grasp
+    goes back up to the hover point. It acts from any state: cube already grasped, dropped
+    somewhere, gripper far away or closed. The gripper stays pointing down; its orientation
+    is the yaw alone.
     """
 
     task: PickPlaceTask
+    #: A viewpoint that sees the floor around the target.
+    camera_goal: ClassVar[np.ndarray] = np.array([0.80, -0.25, 0.45])
 
     def reset(self) -> None:
         super().reset()
-        self._yaw: float | None = None
+        self._yaw: float | None = None  # commanded TCP yaw
 
-    # ------------------------------------------------------------------ simulator reads
+    @property
+    def object_geom(self) -> int:
+        return self.task.cube_geom
 
     def grasped(self) -> bool:
-        """Both finger pads touch the cube."""
-        return self._contacts.both(self.task.cube_geom)
+        """Both finger pads touch the cube (:meth:`holding`)."""
+        return self.holding()
 
-    # ------------------------------------------------------------------------- policy
+    # ------------------------------------------------------------------- orientation
 
-    def act(self) -> np.ndarray:
-        env, task = self.env, self.task
-        cube = task.cube_pos(env.data)
-        cube_yaw = _cube_yaw(task.cube_quat(env.data))
-        tcp, _ = env.tcp_pose()
-        tcp_yaw = float(env.agent_pos_physical()[5])
-        self._take_over(tcp)
-        if self._yaw is None or abs(self._yaw - tcp_yaw) > 0.3:
+    def _resync_orientation(self, tcp_rot: np.ndarray) -> None:
+        tcp_yaw = float(self.env.agent_pos_physical()[5])
+        if self._yaw is None or abs(self._yaw - tcp_yaw) > RESYNC_ANGLE:
             self._yaw = tcp_yaw
 
-        if self.grasped():
-            self._closing = 0
-            goal, yaw, opening, speed = self._carry(cube, tcp)
-        else:
-            goal, yaw, opening, speed = self._pick(cube, cube_yaw, tcp)
+    def _turn(self, orientation: float) -> np.ndarray:
+        assert self._yaw is not None
+        self._yaw += float(np.clip(_wrap_angle(orientation - self._yaw), -TURN_SPEED, TURN_SPEED))
+        return np.array([0.0, 0.0, self._yaw])
 
-        self._yaw += float(np.clip(_wrap_angle(yaw - self._yaw), -YAW_SPEED, YAW_SPEED))
-        euler = np.array([0.0, 0.0, self._yaw])
-        return self._command(goal, speed, euler, CAMERA_POS, SPEED, opening)
+    # ------------------------------------------------------------------------- moves
 
-    def _carry(self, cube: np.ndarray, tcp: np.ndarray) -> tuple[np.ndarray, float, float, float]:
+    def _cube(self) -> tuple[np.ndarray, float]:
+        data = self.env.data
+        return self.task.cube_pos(data), _cube_yaw(self.task.cube_quat(data))
+
+    def _hover(self, cube: np.ndarray) -> np.ndarray:
+        return np.array([cube[0], cube[1], max(HOVER_HEIGHT, cube[2] + 0.07)])
+
+    def _grasp_pose(self) -> tuple[np.ndarray, float]:
+        return self._cube()
+
+    def _at_grasp(self, tcp: np.ndarray, tcp_rot: np.ndarray) -> bool:
+        cube, _ = self._cube()
+        return bool(
+            np.linalg.norm(cube[:2] - tcp[:2]) < AT_GRASP_XY and abs(tcp[2] - cube[2]) < AT_GRASP_Z
+        )
+
+    def _hold(self, tcp: np.ndarray, tcp_rot: np.ndarray) -> Move:
         """Holding the cube: lift, move over the target, lower, release."""
+        cube, _ = self._cube()
         grip_offset = tcp - cube  # keep the cube where it sits between the fingers
         target = self.task.target_pos
         error_xy = np.linalg.norm(target[:2] - cube[:2])
@@ -98,39 +120,29 @@ class PickPlaceExpert(ScriptedExpert):
                     goal[:2] = target[:2] + grip_offset[:2]
             else:
                 goal = np.array([*(target[:2] + grip_offset[:2]), CARRY_HEIGHT + grip_offset[2]])
-            return goal, yaw, CLOSED, SPEED
+            return Move(goal, yaw, CLOSED, SPEED)
         # Over the target: lower until the cube rests on the floor, then open.
         goal = np.array([*(target[:2] + grip_offset[:2]), CUBE_HALF + grip_offset[2]])
         opening = OPEN if cube[2] < CUBE_HALF + 0.004 else CLOSED
-        return goal, yaw, opening, FINE_SPEED
+        return Move(goal, yaw, opening, FINE_SPEED)
 
-    def _pick(
-        self, cube: np.ndarray, cube_yaw: float, tcp: np.ndarray
-    ) -> tuple[np.ndarray, float, float, float]:
-        """Not holding the cube: open, hover over it, descend, close."""
+    def _after_failed_grasp(self, tcp: np.ndarray, tcp_rot: np.ndarray) -> Move:
+        """Closed on nothing: open and start again from above."""
+        cube, cube_yaw = self._cube()
+        return Move(self._hover(cube), cube_yaw, OPEN, FINE_SPEED)
+
+    def _approach(self, tcp: np.ndarray, tcp_rot: np.ndarray) -> Move:
+        """Not holding the cube: open, hover over it turned to its yaw, descend."""
+        cube, cube_yaw = self._cube()
+        if self.env.opening() < OPEN_ENOUGH:  # closed on nothing: open where we are
+            return Move(tcp.copy(), cube_yaw, OPEN, FINE_SPEED)
         error_xy = np.linalg.norm(cube[:2] - tcp[:2])
         yaw_error = abs(_wrap_angle(cube_yaw - (self._yaw or 0.0)))
-        hover = np.array([cube[0], cube[1], max(HOVER_HEIGHT, cube[2] + 0.07)])
-        grasp = cube.copy()
-        at_grasp = error_xy < 0.01 and abs(tcp[2] - grasp[2]) < 0.006
-
-        if self._closing > 0 or (at_grasp and self.env.opening() > 0.9 * OPEN):
-            # Close on the cube; give the fingers a few steps before judging the grasp.
-            self._closing += 1
-            if self._closing <= CLOSE_STEPS:
-                return grasp, cube_yaw, CLOSED, FINE_SPEED
-            self._closing = 0  # no grasp: open and start again from above
-            return hover, cube_yaw, OPEN, FINE_SPEED
-        if self.env.opening() < 0.9 * OPEN:  # closed on nothing: open where we are
-            return tcp.copy(), cube_yaw, OPEN, FINE_SPEED
+        hover = self._hover(cube)
         low = tcp[2] < hover[2] - 0.01  # already descending: tolerate a little more
         if error_xy > (2 * ALIGN_XY if low else ALIGN_XY) or yaw_error > 2 * ALIGN_YAW:
             if tcp[2] < hover[2] - 0.02 and error_xy > 0.015:  # rise before moving sideways
-                return np.array([tcp[0], tcp[1], hover[2]]), cube_yaw, OPEN, SPEED
+                return Move(np.array([tcp[0], tcp[1], hover[2]]), cube_yaw, OPEN, SPEED)
             speed = SPEED if error_xy > 0.03 else FINE_SPEED
-            return hover, cube_yaw, OPEN, speed
-        return grasp, cube_yaw, OPEN, FINE_SPEED
-
-
-def _wrap_angle(angle: float) -> float:
-    return float((angle + np.pi) % (2 * np.pi) - np.pi)
+            return Move(hover, cube_yaw, OPEN, speed)
+        return Move(cube.copy(), cube_yaw, OPEN, FINE_SPEED)

@@ -1,18 +1,19 @@
-"""What a task supplies to the task-agnostic :class:`drift_envs.mvs_env.MVSEnv`."""
+"""What a task supplies to the task-agnostic :class:`drift_envs.mvs_env.MVSEnv`.
+
+A task knows its scene, its objects and its goal; it does not know the environment class
+that runs it, nor its scripted expert (the experts are looked up by task in
+:mod:`drift_envs.experts`).
+"""
 
 from __future__ import annotations
 
 import abc
-from typing import TYPE_CHECKING, Protocol
 
 import mujoco
 import numpy as np
 
 from drift_envs.ik.targets import IKTargets
-from drift_envs.scene import Layout
-
-if TYPE_CHECKING:
-    from drift_envs.mvs_env import MVSEnv
+from drift_envs.scene import RailPlacement
 
 # Preferred arm posture (the xArm7's usual "ready" pose, tool pointing down in front of the
 # base), used for both arms by the IK's posture task; rails centred.
@@ -21,25 +22,17 @@ READY_POSTURE = np.array([0.0, 0.0, *READY_ARM, *READY_ARM])
 READY_POSTURE.setflags(write=False)
 
 
-class Expert(Protocol):
-    """A scripted teacher: reads the simulator, returns an action in the env's action space."""
-
-    def reset(self) -> None: ...
-
-    def act(self) -> np.ndarray: ...
-
-
 class Task(abc.ABC):
-    """Scene content, reset sampling, success, state and expert of one MVS task.
+    """Scene content, reset sampling, success and state of one MVS task.
 
     The environment builds the scene from :attr:`scene_xml`, calls :meth:`bind` once the
-    simulation model is compiled, then per episode
-    :meth:`reset` (after the robot is in its start pose) and per step :meth:`is_success`,
-    :meth:`reward` and :meth:`environment_state`. A task object belongs to one environment.
+    simulation model is compiled, then per episode :meth:`reset` (after the robot is in its
+    start pose) and per step :meth:`is_success`, :meth:`dense_reward` and
+    :meth:`environment_state`. A task object belongs to one environment.
     """
 
     #: Where the rails stand; a counter task raises them.
-    layout: Layout = Layout()
+    rails: RailPlacement = RailPlacement()
     #: Asset file of the task's scene: includes ``scene.xml`` and adds furniture and objects.
     scene_xml: str = ""
     #: Bodies left out of the IK model (movable objects the gripper must touch).
@@ -75,7 +68,3 @@ class Task(abc.ABC):
     @abc.abstractmethod
     def dense_reward(self, model: mujoco.MjModel, data: mujoco.MjData) -> float:
         """Shaped reward in [0, 1) for ``reward_type="dense"`` (success gives 1.0)."""
-
-    @abc.abstractmethod
-    def make_expert(self, env: MVSEnv) -> Expert:
-        """The task's scripted expert for ``env`` (see :func:`drift_envs.make_expert`)."""

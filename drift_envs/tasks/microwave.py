@@ -10,8 +10,8 @@ import numpy as np
 from drift_envs.ik.targets import IKTargets
 from drift_envs.mvs_env import MVSEnv
 from drift_envs.rotations import GRIPPER_DOWN, from_relative_euler
-from drift_envs.scene import TCP_SITE, Layout
-from drift_envs.tasks.base import Expert, Task
+from drift_envs.scene import TCP_SITE, RailPlacement
+from drift_envs.tasks.base import Task
 
 COUNTER_HEIGHT = 1.6  # m: the countertop, on which both rails stand
 OVEN_XY = (0.45, 0.23)  # nominal centre of the oven's bottom face on the counter (m)
@@ -34,7 +34,7 @@ START_CAMERA = (0.75, -0.35, COUNTER_HEIGHT + 0.50)
 class MicrowaveTask(Task):
     """The oven, its door and handle, their sampling and the success test."""
 
-    layout = Layout(rail_height=COUNTER_HEIGHT)
+    rails = RailPlacement(rail_height=COUNTER_HEIGHT)
     scene_xml = "microwave.xml"
     ik_excluded_bodies = ("oven",)  # the oven and its door: the IK does not know them
     environment_state_size = 10
@@ -102,11 +102,6 @@ class MicrowaveTask(Task):
         reach = 1.0 - np.tanh(10.0 * np.linalg.norm(tcp - self.handle_frame(data)[0]))
         opened = np.clip(self.door_opening(data) / SUCCESS_ANGLE, 0.0, 1.0)
         return float(0.25 * reach + 0.5 * opened)
-
-    def make_expert(self, env: MVSEnv) -> Expert:
-        from drift_envs.experts.microwave import MicrowaveExpert
-
-        return MicrowaveExpert(env)
 
 
 class MicrowaveEnv(MVSEnv):
@@ -188,4 +183,4 @@ class MicrowaveEnv(MVSEnv):
 
     def __init__(self, **kwargs: Any):
         """Keywords as in the table above (see :class:`drift_envs.mvs_env.MVSEnv`)."""
-        super().__init__(MicrowaveTask(), **kwargs)
+        super().__init__(MicrowaveTask(), **self.check_keywords(kwargs))

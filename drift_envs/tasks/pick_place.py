@@ -11,7 +11,7 @@ from drift_envs.ik.targets import IKTargets
 from drift_envs.mvs_env import MVSEnv
 from drift_envs.rotations import GRIPPER_DOWN
 from drift_envs.scene import TCP_SITE
-from drift_envs.tasks.base import Expert, Task
+from drift_envs.tasks.base import Task
 
 CUBE_HALF = 0.025
 TARGET_XY = (0.45, 0.10)
@@ -98,11 +98,6 @@ class PickPlaceTask(Task):
         place = 1.0 - np.tanh(10.0 * np.linalg.norm(cube - self.target_pos))
         return float(0.25 * reach + 0.5 * place)
 
-    def make_expert(self, env: MVSEnv) -> Expert:
-        from drift_envs.experts.pick_place import PickPlaceExpert
-
-        return PickPlaceExpert(env)
-
 
 class PickPlaceEnv(MVSEnv):
     """``DriftMVS-PickPlace-v0``: pick up a green cube and put it on a red target.
@@ -145,7 +140,11 @@ class PickPlaceEnv(MVSEnv):
     roll, pitch, yaw (bounds +-pi) relative to a level camera looking along world -x, 12 the
     opening. ``action_space="joint"``: ``Box(-1, 1, (17,))``: gripper rail and camera rail
     (+-0.37 m), the gripper arm's joints 1-7 then the camera arm's joints 1-7 (the xArm7
-    ranges, joints 1, 3, 5, 7 narrowed to +-pi), the opening; sent to the servos directly.
+    ranges, joints 1, 3, 5, 7 narrowed to +-pi, read from the model), the opening; sent to
+    the servos directly. ``env.actions`` is the space's object
+    (:mod:`drift_envs.action_spaces`): its layout (``env.actions.layout``, also
+    ``env.action_layout``) and its maps from actions to servo targets and from expert
+    commands to actions.
 
     ## Observation space
 
@@ -217,7 +216,7 @@ class PickPlaceEnv(MVSEnv):
     | action_space     | "reduced_ee"         | "reduced_ee", "ee" or "joint"                   |
     | width, height    | 96, 96               | size of the ``viewpoint`` image                 |
     | render_mode      | None                 | "rgb_array": ``render()`` returns the overview  |
-    | render_width/height | 640, 480          | size of ``render()`` frames                     |
+    | render_width, render_height | 640, 480 | size of ``render()`` frames                |
     | render_quality   | "fast"               | "pretty" adds shadows and 4x multisampling      |
     | reward_type      | "sparse"             | "sparse" or "dense"                             |
     | ik_backend       | "mink"               | "mink" or "placo" (needs the extra ``placo``)   |
@@ -230,4 +229,4 @@ class PickPlaceEnv(MVSEnv):
 
     def __init__(self, **kwargs: Any):
         """Keywords as in the table above (see :class:`drift_envs.mvs_env.MVSEnv`)."""
-        super().__init__(PickPlaceTask(), **kwargs)
+        super().__init__(PickPlaceTask(), **self.check_keywords(kwargs))

@@ -220,3 +220,30 @@ def test_open_and_one_episode_read_touch_only_that_episode(tmp_path):
     assert read_peak < total_image_bytes / 4  # measured: 2.4 MB, the episode is 0.74 MB
     with pytest.raises(Exception):  # noqa: B017 - zarr raises its codec's own error
         dataset.read(3, "observations/pixels/viewpoint", 0, 2)
+
+
+def test_without_zarr_the_error_names_the_extra():
+    """A fresh interpreter in which zarr cannot be imported: importing drift_envs.data says
+    which extra to install, under the distribution's name; the environments still work."""
+    code = (
+        "import sys\n"
+        "sys.modules['zarr'] = None  # import zarr now raises ImportError\n"
+        "import drift_envs\n"
+        "from drift_envs.errors import MissingDependencyError\n"
+        "try:\n"
+        "    import drift_envs.data\n"
+        "except MissingDependencyError as exc:\n"
+        "    assert isinstance(exc, ImportError)\n"
+        "    print('ERROR', exc)\n"
+        "import gymnasium as gym\n"
+        "gym.make('DriftMVS-PickPlace-v0', obs_type='state').reset(seed=0)\n"
+        "print('ENV OK')\n"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120
+    )
+    assert result.returncode == 0, result.stderr
+    lines = dict(line.split(" ", 1) for line in result.stdout.strip().splitlines())
+    assert 'pip install "drift-mvs[data]"' in lines["ERROR"]
+    assert "zarr" in lines["ERROR"]
+    assert lines["ENV"] == "OK"

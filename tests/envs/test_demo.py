@@ -15,4 +15,5 @@ def test_demo_writes_a_video_and_reports_success(tmp_path, capsys):
     assert "success rate 1.00" in capsys.readouterr().out
     frames = [frame for frame in imageio.get_reader(out)]
     assert 40 < len(frames) < 250  # every second step of a 100-500 step episode
-    assert frames[0].shape[0] == 360 and frames[0].shape[1] == 480 + 4 * 120
+    # The 480 x 360 overview and the 120 x 90 viewpoint scaled 4x.
+    assert frames[0].shape[:2] == (360, 480 + 4 * 120)

@@ -12,7 +12,13 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import drift_envs
-from drift_envs.errors import InvalidActionError, InvalidArgumentError, SimulationUnstableError
+from drift_envs.errors import (
+    InvalidActionError,
+    InvalidArgumentError,
+    SimulationUnstableError,
+    UnknownKeywordError,
+)
+from drift_envs.mvs_env import MVSEnv
 from drift_envs.tasks.pick_place import PickPlaceEnv
 from tests.envs.helpers import hold_action, pad_centroids, reduced_action
 
@@ -203,6 +209,26 @@ def test_out_of_range_actions_are_clipped():
 def test_bad_keywords_are_rejected(kwargs, keyword):
     with pytest.raises(InvalidArgumentError, match=keyword):
         PickPlaceEnv(obs_type=kwargs.pop("obs_type", "state"), **kwargs)
+
+
+@pytest.mark.parametrize("env_id", drift_envs.ENV_IDS)
+def test_an_unknown_keyword_is_named_and_the_valid_ones_listed(env_id):
+    with pytest.raises(TypeError, match="'foo'") as info:
+        gym.make(env_id, foo=1)
+    assert isinstance(info.value, UnknownKeywordError) and isinstance(info.value, ValueError)
+    message = str(info.value)
+    valid = message.split("the valid keywords are (")[1].split(")")[0].split(", ")
+    assert valid == sorted(valid) == list(MVSEnv.keywords())
+    assert {"obs_type", "action_space", "width", "ik_backend", "look_at_offset"} <= set(valid)
+    with pytest.raises(UnknownKeywordError, match="'obstype' \\(did you mean 'obs_type'\\?\\)"):
+        gym.make(env_id, obstype="state")
+
+
+def test_the_docstring_table_lists_every_keyword():
+    table = PickPlaceEnv.__doc__.split("## Arguments")[1].split("##")[0]
+    rows = [line.strip() for line in table.splitlines() if line.strip().startswith("|")][2:]
+    documented = {name.strip() for row in rows for name in row.split("|")[1].split(",")}
+    assert documented == set(MVSEnv.keywords())
 
 
 def test_instability_raises_and_is_never_reset_silently(state_env):

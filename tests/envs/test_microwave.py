@@ -151,7 +151,7 @@ def test_expert_acts_in_the_other_action_spaces(action_space):
     assert expert_success_rate(ENV_ID, action_space, range(100, 106)) >= 5 / 6
 
 
-def test_takes_over_after_a_learner_wandered_off(env):
+def test_acts_after_a_learner_wandered_off(env):
     """Random actions first (gripper anywhere, turned any way, door ajar), then the expert."""
     expert = drift_envs.make_expert(env)
     results = []
@@ -168,7 +168,7 @@ def test_takes_over_after_a_learner_wandered_off(env):
     assert all(results), results
 
 
-def test_fresh_expert_takes_over_mid_pull_and_after_the_handle_is_let_go(env):
+def test_a_fresh_expert_acts_mid_pull_and_after_the_handle_is_let_go(env):
     expert = drift_envs.make_expert(env)
     env.reset(seed=3)
     expert.reset()
