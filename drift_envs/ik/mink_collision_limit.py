@@ -12,6 +12,9 @@ import mink
 import mujoco
 import numpy as np
 
+# Fewer pairs than this are all measured every step, without the broad phase.
+BROAD_PHASE_MIN_PAIRS = 16
+
 
 class CollisionLimit(mink.Limit):
     """Keep geom pairs apart: a bound on the QP's displacement along each pair's normal.
@@ -28,7 +31,9 @@ class CollisionLimit(mink.Limit):
 
     A broad phase skips pairs that cannot be within range: bounding spheres (MuJoCo's
     ``geom_rbound``) farther apart than the detection distance, or a geom whose bounding
-    sphere lies that far above a plane. It only drops pairs that would give no row.
+    sphere lies that far above a plane. It only drops pairs that would give no row, and runs
+    only for :data:`BROAD_PHASE_MIN_PAIRS` pairs or more: for fewer, its array operations
+    cost more than the distance queries they save (measured: 15 arm-floor pairs, about 1.3x).
 
     Args:
         model: the robot model.
@@ -57,32 +62,43 @@ class CollisionLimit(mink.Limit):
         self._fromto = np.zeros(6)
         self._jac1 = np.zeros((3, model.nv))
         self._jac2 = np.zeros((3, model.nv))
-        # Broad phase: pairs of bounded geoms, and plane-geom pairs (plane first).
+        self._pair_list = [(int(a), int(b)) for a, b in self.pairs]
+        self._all = np.arange(len(self._pair_list))
+        self._broad_phase = len(self._pair_list) >= BROAD_PHASE_MIN_PAIRS
+        # Broad phase: pairs of bounded geoms (culled by bounding spheres), plane-geom pairs
+        # (culled by the other geom's height over the plane), and the rest (never culled).
         rbound, g1, g2 = model.geom_rbound, self.pairs[:, 0], self.pairs[:, 1]
         is_plane = model.geom_type == mujoco.mjtGeom.mjGEOM_PLANE
         bounded = (rbound[g1] > 0) & (rbound[g2] > 0)
         plane_first = is_plane[g1] & (rbound[g2] > 0)
         plane_second = is_plane[g2] & (rbound[g1] > 0)
         on_plane = (plane_first | plane_second) & ~bounded
-        self._always = np.flatnonzero(~bounded & ~on_plane)  # never culled
+        self._always = np.flatnonzero(~bounded & ~on_plane)
         self._spheres = np.flatnonzero(bounded)
-        self._sphere_reach = rbound[g1[self._spheres]] + rbound[g2[self._spheres]]
+        self._sphere_a, self._sphere_b = g1[self._spheres], g2[self._spheres]
+        self._sphere_reach = rbound[self._sphere_a] + rbound[self._sphere_b]
         self._planes = np.flatnonzero(on_plane)
         first = plane_first[self._planes]
         self._plane = np.where(first, g1[self._planes], g2[self._planes])
         self._other = np.where(first, g2[self._planes], g1[self._planes])
+        self._other_reach = rbound[self._other]
 
     def candidates(self, data: mujoco.MjData) -> np.ndarray:
         """Indices of the pairs the broad phase cannot rule out."""
+        if not self._broad_phase:
+            return self._all
         far = self.detection_distance
         xpos = data.geom_xpos
-        gap = xpos[self.pairs[self._spheres, 0]] - xpos[self.pairs[self._spheres, 1]]
-        reach = self._sphere_reach + far
-        near = self._spheres[np.einsum("ij,ij->i", gap, gap) <= reach * reach]
-        normals = data.geom_xmat[self._plane][:, [2, 5, 8]]  # each plane's z axis
-        height = np.einsum("ij,ij->i", normals, xpos[self._other] - xpos[self._plane])
-        above = self._planes[height <= far + self.model.geom_rbound[self._other]]
-        return np.concatenate([self._always, near, above])
+        found = [self._always]
+        if self._spheres.size:
+            gap = xpos[self._sphere_a] - xpos[self._sphere_b]
+            reach = self._sphere_reach + far
+            found.append(self._spheres[np.einsum("ij,ij->i", gap, gap) <= reach * reach])
+        if self._planes.size:
+            normals = data.geom_xmat[self._plane][:, [2, 5, 8]]  # each plane's z axis
+            height = np.einsum("ij,ij->i", normals, xpos[self._other] - xpos[self._plane])
+            found.append(self._planes[height <= far + self._other_reach])
+        return np.concatenate(found)
 
     def compute_qp_inequalities(
         self, configuration: mink.Configuration, dt: float
@@ -92,7 +108,7 @@ class CollisionLimit(mink.Limit):
         far = self.detection_distance
         rows, bounds = [], []
         for index in self.candidates(data):
-            geom1, geom2 = (int(g) for g in self.pairs[index])
+            geom1, geom2 = self._pair_list[index]
             dist = mujoco.mj_geomDistance(model, data, geom1, geom2, far, self._fromto)
             if dist >= far - 1e-12:
                 continue
