@@ -2,6 +2,7 @@
 
     python benchmarks/env_speed.py            # under a minute
     python benchmarks/env_speed.py --rounds 3 --steps 100 --backends mink --profile
+    python benchmarks/env_speed.py --compare-with ../old-checkout   # before / after a change
 
 For each observation configuration (state only, 96x96 pixels, 640x480 pixels) and each IK
 backend (mink, and placo when its extra is installed) it times ``env.step`` (IK, 20 physics
@@ -12,6 +13,12 @@ single-threaded and pinned to one CPU core; it prints medians over the rounds, t
 the backends and the ratio to the bare physics. A breakdown shows where a state-only step's
 time goes: the IK solve (QP iterations, collision rows), the physics, the observation and
 rendering.
+
+``--compare-with DIR`` times this checkout's ``drift_envs`` against the one in another
+checkout ``DIR`` (a ``git worktree`` or an unpacked ``git archive`` of the baseline): two
+worker processes, one per checkout, pinned to the same core, each replaying its own expert
+episode; the rounds alternate between them (and which goes first), and it prints medians and
+the median of the per-round ratios.
 """
 
 from __future__ import annotations
@@ -27,9 +34,13 @@ import drift_envs  # noqa: E402  (first: it picks the headless GL backend before
 # isort: split
 import argparse  # noqa: E402
 import importlib.util  # noqa: E402
+import json  # noqa: E402
 import statistics  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
 import time  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
@@ -46,6 +57,8 @@ GOALS = {"state": 500.0, "pixels 96x96": 200.0}  # steps per second (issue 2)
 
 
 BACKENDS = ("mink", "placo")
+REPO = Path(__file__).resolve().parents[1]
+ANSWER = "ENV_SPEED "  # prefix of a worker's answers (anything else on its stdout is skipped)
 
 
 @dataclass
@@ -54,6 +67,7 @@ class Args:
     steps: int = 150
     profile: bool = False
     backends: tuple[str, ...] = BACKENDS
+    compare_with: str | None = None  # another checkout to time against, round by round
 
 
 def available_backends(wanted: tuple[str, ...]) -> tuple[str, ...]:
@@ -288,15 +302,120 @@ def main(args: Args) -> dict[str, dict[str, float]]:
     return results
 
 
+def serve() -> None:
+    """A worker of :func:`compare`: replays of this process's ``drift_envs`` (whichever
+    checkout ``PYTHONPATH`` points at), timed on request (one JSON line in, one out)."""
+    actions, _ = record_expert_episode()
+    replays: dict[tuple[str, str], Replay] = {}
+    print(ANSWER + json.dumps({"drift_envs": drift_envs.__file__}), flush=True)
+    for line in sys.stdin:
+        request = json.loads(line)
+        key = (request["config"], request["backend"])
+        if key not in replays:
+            env = PickPlaceEnv(ik_backend=key[1], **CONFIGS[key[0]])
+            replays[key] = Replay(env, actions)
+            replays[key].time_steps(10)  # warm-up: first renders, caches
+        ms = 1e3 * replays[key].time_steps(request["steps"])
+        print(ANSWER + json.dumps({"ms": ms}), flush=True)
+
+
+class Worker:
+    """A :func:`serve` process running the ``drift_envs`` of the checkout ``tree``."""
+
+    def __init__(self, tree: Path):
+        if not (tree / "drift_envs" / "__init__.py").is_file():
+            raise SystemExit(f"{tree} is not a checkout of this repository (no drift_envs)")
+        environ = dict(os.environ, PYTHONPATH=str(tree))
+        self.process = subprocess.Popen(
+            [sys.executable, __file__, "--serve"],
+            cwd=tree,
+            env=environ,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        self.package = self._answer()["drift_envs"]
+
+    def _answer(self) -> dict:
+        assert self.process.stdout is not None
+        for line in self.process.stdout:
+            if line.startswith(ANSWER):
+                return json.loads(line[len(ANSWER) :])
+        raise RuntimeError(f"benchmark worker exited ({self.process.wait()})")
+
+    def time(self, config: str, backend: str, steps: int) -> float:
+        assert self.process.stdin is not None
+        request = {"config": config, "backend": backend, "steps": steps}
+        self.process.stdin.write(json.dumps(request) + "\n")
+        self.process.stdin.flush()
+        return self._answer()["ms"]
+
+    def close(self) -> None:
+        assert self.process.stdin is not None
+        self.process.stdin.close()
+        self.process.wait(timeout=60)
+
+
+def compare(args: Args) -> dict[str, dict[str, float]]:
+    """This checkout against ``args.compare_with``, interleaved round by round."""
+    assert args.compare_with is not None
+    core = pin_to_one_core()  # the workers inherit the affinity: both on this core
+    backends = available_backends(args.backends)
+    workers = {"this": Worker(REPO), "other": Worker(Path(args.compare_with).resolve())}
+    print(f"pinned to CPU core {core}; {args.rounds} interleaved rounds of {args.steps} steps")
+    for name, worker in workers.items():
+        print(f"  {name}: {worker.package}")
+    times: dict[tuple[str, str, str], list[float]] = {}
+    for round_index in range(args.rounds):
+        order = list(workers) if round_index % 2 == 0 else list(workers)[::-1]
+        for config in CONFIGS:
+            for backend in backends:
+                for name in order:
+                    ms = workers[name].time(config, backend, args.steps)
+                    times.setdefault((name, config, backend), []).append(ms)
+    for worker in workers.values():
+        worker.close()
+    results = {}
+    print(f"\n{'observation':<16}{'backend':>8}{'this ms':>10}{'other ms':>10}{'this/other':>12}")
+    for config in CONFIGS:
+        for backend in backends:
+            this, other = times["this", config, backend], times["other", config, backend]
+            ratio = statistics.median(a / b for a, b in zip(this, other, strict=True))
+            results[f"{config} {backend}"] = {
+                "this_ms": statistics.median(this),
+                "other_ms": statistics.median(other),
+                "ratio": ratio,
+            }
+            print(
+                f"{config:<16}{backend:>8}{statistics.median(this):10.3f}"
+                f"{statistics.median(other):10.3f}{ratio:11.2f}x"
+            )
+    print("(medians over rounds; the ratio is the median of the per-round ratios)")
+    return results
+
+
 def parse_args(argv: list[str] | None = None) -> Args:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=Args.rounds)
     parser.add_argument("--steps", type=int, default=Args.steps)
     parser.add_argument("--profile", action="store_true")
     parser.add_argument("--backends", nargs="+", choices=BACKENDS, default=list(BACKENDS))
+    parser.add_argument(
+        "--compare-with",
+        metavar="DIR",
+        default=None,
+        help="another checkout of this repository to time against, round by round",
+    )
     ns = parser.parse_args(argv)
-    return Args(ns.rounds, ns.steps, ns.profile, tuple(ns.backends))
+    return Args(ns.rounds, ns.steps, ns.profile, tuple(ns.backends), ns.compare_with)
 
 
 if __name__ == "__main__":
-    main(parse_args())
+    if sys.argv[1:] == ["--serve"]:
+        serve()
+    else:
+        arguments = parse_args()
+        if arguments.compare_with:
+            compare(arguments)
+        else:
+            main(arguments)
