@@ -11,7 +11,7 @@ import drift_envs
 from drift_policy.dagger import EvalResult, evaluate
 
 NAMES = {"agent_pos": "agent_pos", "environment_state": "environment_state"}
-CAP = 150  # steps: the expert needs 137 to 158 on the seeds below
+CAP = 130  # steps: the expert needs 124, 132 and 122 on the seeds below
 
 
 class WithExpert(gym.Wrapper):
@@ -61,7 +61,7 @@ def _alone(seed: int) -> tuple[bool, int]:
 
 
 def test_partial_last_wave_gives_each_seed_its_own_outcome():
-    seeds = [200_001, 200_000, 5]
+    seeds = [6, 200_002, 8]
     expected = [_alone(s) for s in seeds]
     # The seeds are informative: a failure at the cap among successes of other lengths.
     assert len({d for _, d in expected}) == 3 and {ok for ok, _ in expected} == {True, False}
