@@ -60,9 +60,9 @@ def test_failed_episodes_are_kept_when_told_and_labels_are_the_experts(tmp_path)
 
 def test_the_progress_bar_shows_each_episode_with_its_own_attempt_count(tmp_path, capsys):
     collect = load_example("collect_demos")
-    env = gym.make("DriftMVS-PickPlace-v0", obs_type="state", max_episode_steps=140)
+    env = gym.make("DriftMVS-PickPlace-v0", obs_type="state", max_episode_steps=125)
     dataset = EpisodeDataset.create(tmp_path / "d.zarr", env_id="DriftMVS-PickPlace-v0")
-    # Cut at 140 steps the expert fails on some seeds (0, 1, 4 take 141-145 steps): the
+    # Cut at 125 steps the expert fails on some seeds (0 and 3 take 126 and 127 steps): the
     # attempts run ahead of the stored count.
     result = collect.collect(env, dataset, 3, keep_failed=False, max_attempts=12)
     env.close()
