@@ -5,6 +5,8 @@ model = drift_policy.modulate(unet)            # every Conv1d becomes rank-modul
 drift_policy.max_rank(model)                   # largest per-layer full rank
 drift_policy.set_rank(model, 256, optimizer=opt)   # re-split; the optimizer follows
 plain = drift_policy.demodulate(model)         # ordinary layers, same outputs
+
+Data-parallel training across rank changes: :mod:`drift_policy.distributed`.
 """
 
 from drift_policy.exceptions import (
@@ -16,6 +18,7 @@ from drift_policy.exceptions import (
     OptimizerStateError,
     PolicyInputError,
     ScheduleError,
+    StaleWrapperError,
     UnsupportedLayerError,
 )
 from drift_policy.lora import LoRALayer, inject_lora, lora_layers, merge_lora, set_lora_rank
@@ -51,6 +54,7 @@ __all__ = [
     "RankScheduler",
     "Resplit",
     "ScheduleError",
+    "StaleWrapperError",
     "UnsupportedLayerError",
     "demodulate",
     "inject_lora",

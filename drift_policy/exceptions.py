@@ -44,3 +44,8 @@ class ScheduleError(DriftPolicyError, ValueError):
 
 class PolicyInputError(DriftPolicyError, ValueError):
     """Bad input to the reference diffusion policy: wrong shapes, missing keys, NaN values."""
+
+
+class StaleWrapperError(DriftPolicyError, RuntimeError):
+    """A DistributedDataParallel wrapper used after the trainable tensors it registered were
+    replaced (a rank change, LoRA injection or merge); see :mod:`drift_policy.distributed`."""

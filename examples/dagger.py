@@ -36,6 +36,16 @@ starts over.
 seed s ``10_000 + 1_000 s + j``; evaluations on the test seeds ``200_000 + k`` (reported) or,
 with ``--eval-split validation``, ``100_000 + k`` (for any choice made while developing).
 
+**Several processes.** ``torchrun --nproc_per_node=N examples/dagger.py ...`` (with
+``--nnodes``, ``--node-rank`` and ``--rdzv-*`` on several machines) trains data-parallel:
+NCCL on CUDA (process k on ``cuda:LOCAL_RANK``), gloo on the CPU. The preset's batch is the
+global batch and must divide by N (otherwise the run stops before anything starts, naming
+both numbers). Process 0 collects the demonstrations, rolls out, writes the run folder and
+prints; every process reads the demonstrations and, to resume, the checkpoint and online
+store, so the run folder must be visible to all of them (one machine, or a shared
+filesystem). Kill the whole job and start the same command to resume. README: "More than one
+GPU or machine".
+
 Presets (``--show-config`` prints one resolved): ``smoke`` (seconds; the tests run it),
 ``demo`` (a few minutes: what ``make demo`` runs), ``cpu`` (a real run for a 2-core machine:
 state observations, a (32, 64, 128) U-Net whose largest layer rank is 128, r_min = 16),
@@ -65,6 +75,7 @@ if TYPE_CHECKING:
 
     from drift_envs.data import EpisodeDataset
     from drift_policy.dagger import DaggerConfig, DaggerRunner
+    from drift_policy.dagger.world import World
     from drift_policy.diffusion import DiffusionPolicy
 
 # The choices of --algo and --task, written out so that --help needs no import of torch or
@@ -703,13 +714,30 @@ def open_run_folder(args: Args, experiment: Experiment, run_dir: Path) -> dict[s
     return None  # the runner says from where it resumes
 
 
-def make_runner(args: Args, experiment: Experiment, run_dir: Path) -> DaggerRunner:
-    """The demonstrations, env, policy, config and online store of the run, in a runner."""
+def start_processes(experiment: Experiment) -> World:
+    """The processes of the run: torchrun's (its environment variables; the process group is
+    initialised here), or this one alone. A batch that does not divide over them stops the
+    run before anything starts."""
+    from drift_policy.dagger.world import World
+
+    world = World.from_environment(experiment.device)
+    try:
+        world.shard_size(experiment.settings.batch_size)
+    except ValueError as error:
+        world.close()
+        raise SystemExit(f"examples/dagger.py: {error}") from None
+    return world
+
+
+def make_runner(args: Args, experiment: Experiment, run_dir: Path, world: World) -> DaggerRunner:
+    """The demonstrations, env, policy, config and online store of the run, in a runner
+    (process 0 collects the demonstrations and owns the store; the others read them)."""
     import gymnasium as gym
     import torch
     from tqdm import tqdm
 
     import drift_envs
+    from drift_envs.data import EpisodeDataset
     from drift_policy.dagger import DaggerRunner
     from drift_policy.dagger.adapters import full_rank
 
@@ -718,15 +746,21 @@ def make_runner(args: Args, experiment: Experiment, run_dir: Path) -> DaggerRunn
         drift_envs.TASKS[experiment.task],
         env_kwargs(experiment),
     )
-    dataset = collect_demos.cached(
-        demos_path(args, experiment),
-        env_id,
-        kwargs,
-        settings.demos,
-        keep_failed=not settings.successful_demos_only,
-        max_attempts=demo_attempts(settings),
-        progress=args.progress,
-    )
+    if world.is_main:
+        dataset = collect_demos.cached(
+            demos_path(args, experiment),
+            env_id,
+            kwargs,
+            settings.demos,
+            keep_failed=not settings.successful_demos_only,
+            max_attempts=demo_attempts(settings),
+            progress=args.progress,
+        )
+        online = online_store(run_dir, env_id, kwargs, experiment.algo)
+    world.barrier()  # the demonstrations and the store exist from here on
+    if not world.is_main:
+        dataset = EpisodeDataset.open(demos_path(args, experiment))
+        online = EpisodeDataset.open(run_dir / "online.zarr")  # read on resuming only
     demos = Subset(dataset, settings.demos)
     torch.manual_seed(experiment.seed)
     env = gym.make(env_id, **kwargs)
@@ -739,7 +773,7 @@ def make_runner(args: Args, experiment: Experiment, run_dir: Path) -> DaggerRunn
         env,
         drift_envs.make_expert(env),
         demos,
-        online_store(run_dir, env_id, kwargs, experiment.algo),
+        online,
         obs_names(experiment),
         run_dir,
         make_eval_envs=lambda: gym.vector.SyncVectorEnv(
@@ -747,6 +781,7 @@ def make_runner(args: Args, experiment: Experiment, run_dir: Path) -> DaggerRunn
         ),
         progress=args.progress,
         log=tqdm.write,
+        world=world,
     )
 
 
@@ -761,19 +796,36 @@ def main(args: Args) -> dict[str, Any]:
     check_choices()
     if args.threads is not None:
         torch.set_num_threads(args.threads)
+    world = start_processes(experiment)
+    try:
+        return run(args, experiment, world)
+    finally:
+        world.close()
+
+
+def run(args: Args, experiment: Experiment, world: World) -> dict[str, Any]:
+    """The run on this process: process 0 opens the run folder, writes it and prints."""
     run_dir = run_folder(args)
     title = f"{experiment.algo} on {experiment.task} ({experiment.obs}, {experiment.preset})"
     title += f", run folder {run_dir}"
-    finished = open_run_folder(args, experiment, run_dir)
+    if world.distributed:
+        title += f", {world.size} processes"
+    finished = world.broadcast(
+        open_run_folder(args, experiment, run_dir) if world.is_main else None
+    )
     if finished is not None:
-        plot_results.print_run(finished, title)
+        if world.is_main:
+            plot_results.print_run(finished, title)
         return finished
-    runner = make_runner(args, experiment, run_dir)
-    settings_file = {"variant": variant_name(args), "experiment": as_json(experiment)}
-    (run_dir / SETTINGS).write_text(json.dumps(settings_file, indent=2) + "\n")
+    runner = make_runner(args, experiment, run_dir, world)
+    if world.is_main:
+        settings_file = {"variant": variant_name(args), "experiment": as_json(experiment)}
+        (run_dir / SETTINGS).write_text(json.dumps(settings_file, indent=2) + "\n")
     summary = runner.run()
     runner.online.close()  # type: ignore[attr-defined]
     runner.env.close()
+    if not world.is_main:
+        return summary
     if args.videos > 0:
         write_videos(runner, experiment, args.videos)
     if args.plots:

@@ -33,13 +33,12 @@ from torch import nn
 from drift_policy import (
     RankSchedule,
     RankScheduler,
-    Resplit,
+    distributed,
     inject_lora,
     lora_layers,
     max_rank,
     modulate,
     modulated_layers,
-    rebind_optimizer,
     set_lora_rank,
     set_rank,
 )
@@ -149,21 +148,8 @@ class LoRAAtSwitch(AdapterPlan):
 
     def to_online(self, module: nn.Module, optimizer: torch.optim.Optimizer) -> Structure | None:
         r_min = self.config.r_min
-        before = {n: m.weight for n, m in module.named_modules() if isinstance(m, nn.Conv1d)}
-        inject_lora(module, r_min, alpha=self.config.lora_alpha)
-        changes = [
-            Resplit(
-                layer,
-                name,
-                layer.max_rank,
-                layer.current_rank,
-                {"weight": before[name]},
-                layer.trainable_tensors(),
-            )
-            for name, layer in lora_layers(module)
-            if name in before
-        ]
-        rebind_optimizer(optimizer, changes, moments="reset")
+        # The plain weights leave the optimizer, the adapters enter it with fresh state.
+        distributed.inject_lora(module, r_min, alpha=self.config.lora_alpha, optimizer=optimizer)
         return Structure("lora", r_min)
 
     def rank(self, module: nn.Module) -> int:

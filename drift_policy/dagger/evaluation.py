@@ -22,6 +22,15 @@ class EvalResult:
     successes: tuple[bool, ...]
     durations: tuple[int, ...]
 
+    @classmethod
+    def join(cls, parts: Sequence[EvalResult]) -> EvalResult:
+        """The results of consecutive seed ranges as one, in the given order."""
+        return cls(
+            tuple(s for p in parts for s in p.seeds),
+            tuple(s for p in parts for s in p.successes),
+            tuple(d for p in parts for d in p.durations),
+        )
+
     @property
     def success_rate(self) -> float:
         return float(np.mean(self.successes)) if self.successes else 0.0
@@ -35,6 +44,14 @@ class EvalResult:
     def duration_success(self) -> DurationStats:
         """Task duration over the successful episodes only."""
         return task_durations(self.durations, self.successes).success
+
+
+def waves(seeds: Sequence[int], width: int) -> list[list[int]]:
+    """``seeds`` in consecutive waves of ``width`` (the last may be shorter): what
+    :func:`evaluate` resets the vector env with, one wave at a time."""
+    if width < 1:
+        raise ValueError(f"waves: width must be >= 1, got {width!r}")
+    return [[int(s) for s in seeds[i : i + width]] for i in range(0, len(seeds), width)]
 
 
 def _wave(
@@ -87,9 +104,7 @@ def evaluate(
     """
     successes: list[bool] = []
     durations: list[int] = []
-    n = envs.num_envs
-    for start in range(0, len(seeds), n):
-        wave = [int(s) for s in seeds[start : start + n]]
+    for wave in waves(seeds, envs.num_envs):
         wave_successes, wave_durations = _wave(envs, actor, wave, obs_names, obs_horizon)
         successes += wave_successes
         durations += wave_durations

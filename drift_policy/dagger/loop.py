@@ -26,6 +26,21 @@ rank changes, not batch assembly, rollouts, evaluations or resets.
 **Resume.** After every epoch and iteration the runner checkpoints the run
 (:mod:`drift_policy.dagger.resume`). Constructed again with the same arguments, ``run()``
 continues after the last complete epoch or iteration, bit for bit as if never interrupted.
+
+**Several processes** (``world``, :mod:`drift_policy.dagger.world`; ``torchrun``). Training
+is data-parallel (:mod:`drift_policy.dagger.training`): the config's batch is the global
+batch, split evenly. Every rank change, LoRA injection and the switch to online adaptation
+happens on every process, followed by a fresh DDP wrapper. Process 0 runs the online
+rollouts (the expert gate is sequential by nature) and appends them to the store; the
+episode reaches every other process by a broadcast before the next training pass (no shared
+filesystem needed for it). Evaluations are split across the processes by waves (one reset of
+the vector env each, its sampling noise seeded by its first seed) and gathered: the same
+outcomes as one process on the same seeds. CT and MBT are those of the slowest process (a MAX
+over the processes once per epoch or iteration); process 0 writes the metrics, checkpoints
+(with every process's training generator) and the summary, whose ``world_size`` says how
+many processes trained. To resume, every process reads the checkpoint, the demonstrations and
+the online store (one machine, or a filesystem shared by the machines): kill the whole job
+and start the same command, with the same number of processes.
 """
 
 from __future__ import annotations
@@ -44,24 +59,27 @@ from tqdm import tqdm
 
 from drift_policy.dagger import resume, seeds
 from drift_policy.dagger.config import DaggerConfig
-from drift_policy.dagger.evaluation import evaluate
+from drift_policy.dagger.evaluation import EvalResult, evaluate, waves
 from drift_policy.dagger.metrics import MetricsLog, duration_fields, summarize
 from drift_policy.dagger.rollout import Actor, Expert, RolloutConfig, run_rollout
 from drift_policy.dagger.state import RunState
 from drift_policy.dagger.store import EpisodeSource, EpisodeStore, RolloutEpisode, read_episode
 from drift_policy.dagger.training import Trainer
 from drift_policy.dagger.windows import WindowSampler
+from drift_policy.dagger.world import World
 
 METRICS = "metrics.jsonl"
 SUMMARY = "summary.json"
 
 
-def _session() -> dict[str, Any]:
-    """The machine a run (or a resumed part of it) trains on."""
+def _session(world: World) -> dict[str, Any]:
+    """The machine a run (or a resumed part of it) trains on (process 0's)."""
     return {
         "torch_threads": torch.get_num_threads(),
         "cpus": sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
         "loadavg_at_start": list(os.getloadavg()),
+        "world_size": world.size,
+        "backend": world.backend,
     }
 
 
@@ -87,6 +105,8 @@ class DaggerRunner:
             (``"noise_net"``, the U-Net); ``""``: the whole policy.
         progress: show progress bars (display only: not a setting of the run).
         log: where to say what the run is doing (resuming, evaluating); None: silent.
+        world: the processes of the run (several: data-parallel training, see the module
+            docstring); None: this process alone. Only process 0 shows progress and logs.
     """
 
     def __init__(
@@ -103,11 +123,13 @@ class DaggerRunner:
         adapt: str = "noise_net",
         progress: bool = True,
         log: Callable[[str], None] | None = None,
+        world: World | None = None,
     ) -> None:
         self.config = config
-        self.device = torch.device(config.device)
+        self.world = World.single() if world is None else world
+        self.device = self.world.device(config.device)
         self.policy = policy.to(self.device)
-        self.trainer = Trainer(config, self.policy, adapt, self.device)
+        self.trainer = Trainer(config, self.policy, adapt, self.device, self.world)
         self.env, self.expert = env, expert
         self.demos, self.online = demos, online
         self.obs_names = dict(obs_names)
@@ -115,7 +137,8 @@ class DaggerRunner:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.make_eval_envs = make_eval_envs
         self._eval_envs: gym.vector.VectorEnv | None = None
-        self.progress, self.log = progress, log
+        main = self.world.is_main
+        self.progress, self.log = progress and main, log if main else None
         self.metrics = MetricsLog(self.run_dir / METRICS)
         self.sampler = WindowSampler(policy.obs_horizon, policy.pred_horizon, policy.action_horizon)
         self.rollout_config = RolloutConfig(
@@ -140,14 +163,15 @@ class DaggerRunner:
     def run(self) -> dict[str, Any]:
         """Bootstrapping, then online adaptation, resuming from a checkpoint if there is one;
         returns the summary (also written to ``run_dir/summary.json``)."""
-        resume.remove_stale_temporaries(self.run_dir / resume.CHECKPOINT)
+        if self.world.is_main:
+            resume.remove_stale_temporaries(self.run_dir / resume.CHECKPOINT)
         labels_offline = sum(self._add_episode(self.demos, i) for i in range(len(self.demos)))
         if len(self.sampler) == 0:
             raise ValueError("the demonstrations hold no valid training window")
         saved = resume.load(self.run_dir / resume.CHECKPOINT)
         self.state = self._fresh_start() if saved is None else self._resume(saved)
         self.state.labels_offline = labels_offline
-        self.state.sessions.append(_session())
+        self.state.sessions.append(_session(self.world))
         try:
             self._offline_phase(self.state)
             self._online_phase(self.state)
@@ -155,11 +179,14 @@ class DaggerRunner:
             if self._eval_envs is not None:
                 self._eval_envs.close()
                 self._eval_envs = None
-        summary = summarize(self.metrics.read())
-        summary["config"] = self.config.to_dict()
-        summary["sessions"] = self.state.sessions
-        (self.run_dir / SUMMARY).write_text(json.dumps(summary, indent=2) + "\n")
-        return summary
+        summary = None
+        if self.world.is_main:
+            summary = summarize(self.metrics.read())
+            summary["world_size"] = self.world.size
+            summary["config"] = self.config.to_dict()
+            summary["sessions"] = self.state.sessions
+            (self.run_dir / SUMMARY).write_text(json.dumps(summary, indent=2) + "\n")
+        return self.world.broadcast(summary)
 
     def _say(self, message: str) -> None:
         if self.log is not None:
@@ -177,34 +204,46 @@ class DaggerRunner:
             self.policy.fit_normalizer({"obs": windows["obs"], "action": windows["action"]})
         structure = self.trainer.plan.start()
         self.trainer.start(structure)
-        if len(self.online):
-            self.online.truncate(0)
-        if self.metrics.path.exists():
-            self.metrics.truncate(0)
+        if self.world.is_main:
+            if len(self.online):
+                self.online.truncate(0)
+            if self.metrics.path.exists():
+                self.metrics.truncate(0)
         return RunState(structure)
 
     def _resume(self, saved: dict[str, Any]) -> RunState:
         resume.check_config(saved["config"], self.config.to_dict(), self.run_dir)
+        resume.check_world_size(saved, self.world.size, self.run_dir)
         state = RunState.from_dict(saved["state"])
         self.trainer.restore(state.structure, saved["trainer"])
-        resume.cut_back(self.online, self.metrics, saved)
+        if "train_generators" in saved:  # every process's own noise stream
+            self.trainer.set_process_generator_state(saved["train_generators"][self.world.rank])
+        if self.world.is_main:
+            resume.cut_back(self.online, self.metrics, saved)
+        self.world.barrier()  # the store is cut back before anyone reads it
         for index in range(saved["online_episodes"]):
             self._add_episode(self.online, index)
         self._say(f"resuming {self.run_dir}: {state.describe(self.config)}")
         return state
 
     def _checkpoint(self, state: RunState) -> None:
+        generators = self.world.gather(self.trainer.process_generator_state())
+        if not self.world.is_main:
+            return
         contents = {
             "config": self.config.to_dict(),
             "state": state.to_dict(),
             "trainer": self.trainer.state_dict(),
             "online_episodes": len(self.online),
             "metrics_lines": len(self.metrics),
+            "world_size": self.world.size,
+            "train_generators": generators,
         }
         resume.save_atomically(contents, self.run_dir / resume.CHECKPOINT)
 
     def _commit(self, state: RunState, record: dict[str, Any]) -> None:
-        """Append the unit's metrics line (with the running totals), then checkpoint."""
+        """Append the unit's metrics line (with the running totals), then checkpoint
+        (process 0 writes both; every process calls this)."""
         record.update(
             algo=self.config.algo,
             rank=self.rank(),
@@ -217,25 +256,37 @@ class DaggerRunner:
             online_successes=state.online_successes,
             online_failures=state.online_failures,
         )
-        self.metrics.append(record)
+        if self.world.is_main:
+            self.metrics.append(record)
         self._checkpoint(state)
 
     def _evaluate(self) -> dict[str, Any]:
+        """The learner alone on the evaluation seeds, a wave (one reset of the vector env)
+        at a time, each wave's sampling noise seeded by its first seed, so that the outcomes
+        do not depend on which process ran which wave: process k runs waves k, k + N, ...,
+        and the outcomes are gathered in seed order."""
         if self.make_eval_envs is None:
             return {}
-        if self._eval_envs is None:
-            self._eval_envs = self.make_eval_envs()
         cfg = self.config
         eval_seeds = seeds.evaluation_seeds(cfg.eval_split, cfg.eval_episodes)
         self._say(
             f"evaluating the learner alone: {len(eval_seeds)} episodes on the {cfg.eval_split} "
             f"seeds {eval_seeds[0]}-{eval_seeds[-1]}"
+            + (f" ({self.world.size} processes)" if self.world.distributed else "")
         )
-        generator = torch.Generator(device=self.device).manual_seed(eval_seeds[0])
-        result = evaluate(
-            self._eval_envs, self.actor(generator), eval_seeds, self.obs_names,
-            self.policy.obs_horizon,
-        )  # fmt: skip
+        if self._eval_envs is None:
+            self._eval_envs = self.make_eval_envs()
+        all_waves = waves(eval_seeds, self._eval_envs.num_envs)
+        mine = {}
+        for index in range(self.world.rank, len(all_waves), self.world.size):
+            wave = all_waves[index]
+            generator = torch.Generator(device=self.device).manual_seed(wave[0])
+            mine[index] = evaluate(
+                self._eval_envs, self.actor(generator), wave, self.obs_names,
+                self.policy.obs_horizon,
+            )  # fmt: skip
+        parts = {i: part for gathered in self.world.gather(mine) for i, part in gathered.items()}
+        result = EvalResult.join([parts[i] for i in range(len(all_waves))])
         return {
             "eval_success_rate": result.success_rate,
             **duration_fields(result.durations, result.successes, "eval_"),
@@ -258,11 +309,12 @@ class DaggerRunner:
         )
         for epoch in range(state.epochs_done + 1, cfg.offline_epochs + 1):
             rank_trained = self.rank()
-            stats = self.trainer.train(self.sampler, 1.0)
+            self.trainer.train(self.sampler, 1.0)
             self.trainer.end_epoch()
             last = epoch == cfg.offline_epochs
             if last:
                 state.structure = self.trainer.to_online() or state.structure
+            stats = self.trainer.unit_stats()
             record = {"stage": "offline", "epoch": epoch, "rank_trained": rank_trained, **stats}
             bar.set_postfix(loss=f"{stats['loss']:.4f}", rank=self.rank(), refresh=False)
             if last and cfg.eval_after_offline:
@@ -290,7 +342,8 @@ class DaggerRunner:
             else:
                 state.online_failures += 1
             rank_trained = self.rank()
-            stats = self.trainer.train(self.sampler, cfg.online_epochs)
+            self.trainer.train(self.sampler, cfg.online_epochs)
+            stats = self.trainer.unit_stats()
             record = {
                 "stage": "online",
                 "iteration": iteration,
@@ -320,18 +373,22 @@ class DaggerRunner:
         bar.close()
 
     def _rollout(self, iteration: int) -> RolloutEpisode:
-        """Online rollout ``iteration``: recorded into the store and the training windows."""
-        gated = self.config.algorithm.gated
-        episode = run_rollout(
-            self.env,
-            seeds.online_seed(self.config.seed, iteration),
-            "gated" if gated else "expert",
-            self.rollout_config,
-            actor=self.actor(self.trainer.act_gen) if gated else None,
-            expert=self.expert,
-        )
-        episode.attrs["iteration"] = iteration
-        self.online.append(episode)
+        """Online rollout ``iteration`` (process 0 runs it and records it into the store,
+        every process gets it by broadcast): added to the training windows."""
+        episode = None
+        if self.world.is_main:
+            gated = self.config.algorithm.gated
+            episode = run_rollout(
+                self.env,
+                seeds.online_seed(self.config.seed, iteration),
+                "gated" if gated else "expert",
+                self.rollout_config,
+                actor=self.actor(self.trainer.act_gen) if gated else None,
+                expert=self.expert,
+            )
+            episode.attrs["iteration"] = iteration
+            self.online.append(episode)
+        episode = self.world.broadcast(episode)
         self.sampler.add_episode(
             {k: episode.observations[n] for k, n in self.obs_names.items()},
             episode.actions,

@@ -8,7 +8,9 @@ A checkpoint (``run_dir/checkpoint.pt``, written after every epoch and iteration
 - ``trainer``: the policy's, optimizer's (with its parameter order), scheduler's and EMA's
   state dicts, the random-number generators and the training clock;
 - ``online_episodes`` and ``metrics_lines``: how many episodes the online store and how many
-  lines the metrics file held when it was written.
+  lines the metrics file held when it was written;
+- ``world_size`` and ``train_generators``: how many processes trained, and each one's
+  training generator (diffusion noise), in rank order; a run resumes with as many.
 
 On resuming, the store is cut back to ``online_episodes`` (an episode appended after the
 checkpoint is dropped and recorded again, identically) and the metrics file to
@@ -107,6 +109,18 @@ def check_config(saved: dict[str, Any], config: dict[str, Any], run_dir: Path) -
         f"{run_dir} holds a checkpoint of a run with other settings (changed: {changed}); "
         "use another run folder, or empty this one to start over"
     )
+
+
+def check_world_size(saved: dict[str, Any], world_size: int, run_dir: Path) -> None:
+    """A checkpoint resumes with as many processes as it was written by (each process's
+    training generator is part of the run's state)."""
+    was = int(saved.get("world_size", 1))
+    if was != world_size:
+        raise ValueError(
+            f"{run_dir} holds a checkpoint of a run trained by {was} process(es); it resumes "
+            f"only with {was}, not {world_size} (same command, same --nproc_per_node and "
+            "--nnodes), or empty the folder to start over"
+        )
 
 
 def cut_back(online: EpisodeStore, metrics: MetricsLog, saved: dict[str, Any]) -> None:

@@ -1,16 +1,30 @@
 """The learner's training side of a run: the policy with its adapter plan, the optimizer, the
-EMA, the rank scheduler, the random-number generators and the training clock."""
+EMA, the rank scheduler, the random-number generators and the training clock.
+
+Under several processes (:class:`~drift_policy.dagger.world.World`) the policy trains through
+a DistributedDataParallel wrapper (:mod:`drift_policy.distributed`), rebuilt after every change
+of the trainable tensors (rank changes, LoRA injection and re-injection, the switch to online
+adaptation) on every process at once. Every process draws the same global batch of windows
+(the sampler's generator is the same everywhere) and trains on its contiguous shard; the
+diffusion noise and timesteps come from a generator of its own, so the shards are not
+correlated. DDP averages the shards' gradients, so N processes compute what one process would
+(in distribution; exactly, up to float reduction, for a loss without randomness).
+"""
 
 from __future__ import annotations
 
+import contextlib
+import inspect
 import math
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
+from torch.nn.parallel import DistributedDataParallel
 
-from drift_policy import RankScheduler, trainable_count
+from drift_policy import RankScheduler, distributed, trainable_count
 from drift_policy.dagger import resume
 from drift_policy.dagger.actor import policy_actor, to_torch
 from drift_policy.dagger.adapters import Structure, plan_for
@@ -19,7 +33,32 @@ from drift_policy.dagger.metrics import TrainClock
 from drift_policy.dagger.optimizer import make_optimizer, parameter_order
 from drift_policy.dagger.rollout import Actor
 from drift_policy.dagger.windows import WindowSampler
+from drift_policy.dagger.world import World
 from drift_policy.diffusion import EMA
+
+
+class LossModule(nn.Module):
+    """``policy.compute_loss`` as a module's forward, so that DDP (which hooks ``forward``)
+    sees the training pass."""
+
+    def __init__(self, policy: nn.Module) -> None:
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, batch: dict[str, Any], generator: torch.Generator) -> torch.Tensor:
+        return self.policy.compute_loss(batch, generator=generator)
+
+
+def ddp_settings(device: torch.device) -> dict[str, Any]:
+    """The loop's DDP settings: this process's device, and no buffer broadcast at every
+    forward (the buffers, normaliser statistics and frozen weight parts, are equal on every
+    process; a new wrapper still syncs them from process 0 when it is built)."""
+    settings: dict[str, Any] = {"device_ids": [device.index]} if device.type == "cuda" else {}
+    if "forward_sync_buffers" in inspect.signature(DistributedDataParallel).parameters:
+        settings["forward_sync_buffers"] = False
+    else:  # torch before forward_sync_buffers: no broadcast at init either (equal anyway)
+        settings["broadcast_buffers"] = False
+    return settings
 
 
 class Trainer:
@@ -31,20 +70,30 @@ class Trainer:
     """
 
     def __init__(
-        self, config: DaggerConfig, policy: nn.Module, adapt: str, device: torch.device
+        self,
+        config: DaggerConfig,
+        policy: nn.Module,
+        adapt: str,
+        device: torch.device,
+        world: World | None = None,
     ) -> None:
         self.config = config
         self.policy = policy
         self.adapt = adapt
         self.device = device
+        self.world = World.single() if world is None else world
+        self.world.shard_size(config.batch_size)  # refuse a batch that does not divide
         self.plan = plan_for(config, self.module, adapt)
         self.clock = TrainClock(device)
         self.rng = np.random.default_rng(config.seed)
-        self.train_gen = torch.Generator(device=device).manual_seed(config.seed)
+        train_seed = self.world.generator_seed(config.seed)
+        self.train_gen = torch.Generator(device=device).manual_seed(train_seed)
         self.act_gen = torch.Generator(device=device).manual_seed(config.seed + 1)
         self.optimizer: torch.optim.Optimizer | None = None
         self.scheduler: RankScheduler | None = None
         self.ema: EMA | None = None
+        self.replica: nn.Module | None = None  # the DDP wrapper (several processes only)
+        self._unit: dict[str, Any] = {}
 
     @property
     def module(self) -> nn.Module:
@@ -63,6 +112,7 @@ class Trainer:
         self.scheduler = self.plan.make_scheduler(self.module, self.optimizer)
         if self.scheduler is not None:
             self.scheduler.start()
+        self._wrap()
 
     def state_dict(self) -> dict[str, Any]:
         assert self.optimizer is not None
@@ -94,6 +144,24 @@ class Trainer:
             self.ema.load_state_dict(saved["ema"])
         resume.set_rng_state(saved["rng"], self.rng, self._generators())
         self.clock.total = saved["clock_total"]
+        self._wrap()
+
+    def _wrap(self) -> None:
+        """Build the DDP wrapper (several processes), or a fresh one if the trainable tensors
+        changed since the last: on every process at the same point."""
+        if not self.world.distributed:
+            return
+        if self.replica is None:
+            self.replica = distributed.wrap(LossModule(self.policy), **ddp_settings(self.device))
+        else:
+            self.replica = distributed.rewrap(self.replica)
+
+    def process_generator_state(self) -> torch.Tensor:
+        """This process's training generator state (a checkpoint holds every process's)."""
+        return self.train_gen.get_state()
+
+    def set_process_generator_state(self, state: torch.Tensor) -> None:
+        self.train_gen.set_state(state)
 
     def _generators(self) -> dict[str, torch.Generator]:
         return {"train": self.train_gen, "act": self.act_gen}
@@ -101,22 +169,28 @@ class Trainer:
     # -- training -----------------------------------------------------------------------
 
     def train(self, sampler: WindowSampler, epochs: float) -> dict[str, Any]:
-        """``epochs`` passes over the sampler's windows; the unit's training statistics."""
+        """``epochs`` passes over the sampler's windows (each batch: this process's shard of
+        the global batch); the unit's batch count and mean loss (this process's: the
+        records take :meth:`unit_stats`)."""
         assert self.optimizer is not None
         cfg = self.config
         self.policy.train()
         batches = max(1, math.ceil(epochs * len(sampler) / cfg.batch_size))
+        shard = self.world.shard(cfg.batch_size) if self.world.distributed else None
         start_total = self.clock.total
         losses = []
         for _ in range(batches):
-            batch = sampler.sample(cfg.batch_size, self.rng)
+            batch = sampler.sample(cfg.batch_size, self.rng, shard)
             tensors = {
                 "obs": to_torch(batch["obs"], self.device),  # type: ignore[arg-type]
                 "action": torch.as_tensor(batch["action"]).to(self.device),
             }
             with self.clock.batch():
                 self.optimizer.zero_grad(set_to_none=True)
-                loss = self.policy.compute_loss(tensors, generator=self.train_gen)
+                if self.replica is not None:
+                    loss = self.replica(tensors, self.train_gen)
+                else:
+                    loss = self.policy.compute_loss(tensors, generator=self.train_gen)
                 loss.backward()
                 self.optimizer.step()
                 if self.ema is not None:
@@ -126,24 +200,56 @@ class Trainer:
                 raise FloatingPointError(f"training loss became {value}")
             losses.append(value)
         times = self.clock.take_batch_times()
-        return {
+        self._unit = {
             "batches": batches,
             "batch_time_sum_s": float(sum(times)),
-            "mbt_s": float(np.mean(times)),
             "loss": float(np.mean(losses)),
             "train_time_s": self.clock.total - start_total,
+            "extra_s": self._unit.get("extra_s", 0.0),
+            "start_total": self._unit.get("start_total", start_total),
         }
+        return {"batches": batches, "loss": self._unit["loss"]}
+
+    def unit_stats(self) -> dict[str, Any]:
+        """The training figures of the unit (epoch or iteration) since the last call, over
+        every process in one reduction: batch times and training time of the slowest process
+        (MAX), the loss averaged over the processes' shards; the clock's total becomes the
+        unit's start plus the slowest process's training and rank-change time, on every
+        process alike."""
+        unit, self._unit = self._unit, {}
+        local = [unit["batch_time_sum_s"], unit["train_time_s"], unit["extra_s"], unit["loss"]]
+        (batch_sum, train_time, extra, _), (_, _, _, loss) = self.world.max_and_mean(local)
+        if self.world.distributed:
+            self.clock.total = unit["start_total"] + train_time + extra
+        return {
+            "batches": unit["batches"],
+            "batch_time_sum_s": batch_sum,
+            "mbt_s": batch_sum / unit["batches"],
+            "loss": loss,
+            "train_time_s": train_time,
+        }
+
+    @contextlib.contextmanager
+    def _change(self) -> Iterator[None]:
+        """A change of the trainable tensors, timed as training compute with the fresh DDP
+        wrapper it needs, and noted for :meth:`unit_stats`."""
+        self._unit.setdefault("start_total", self.clock.total)
+        before = self.clock.total
+        with self.clock.extra():
+            yield
+            self._wrap()
+        self._unit["extra_s"] = self._unit.get("extra_s", 0.0) + self.clock.total - before
 
     def end_epoch(self) -> None:
         """After an offline epoch: the scheduler's next rank (timed as training compute)."""
         if self.scheduler is not None:
-            with self.clock.extra():
+            with self._change():
                 self.scheduler.step()
 
     def to_online(self) -> Structure | None:
         """The switch to online adaptation (timed); the module's new structure if it changed."""
         assert self.optimizer is not None
-        with self.clock.extra():
+        with self._change():
             return self.plan.to_online(self.module, self.optimizer)
 
     # -- reading ------------------------------------------------------------------------

@@ -177,12 +177,17 @@ class WindowSampler:
         """Whether each target step is expert-labelled (for checks and tests)."""
         return np.concatenate(self._labels)[target_steps]
 
-    def sample(self, batch_size: int, rng: np.random.Generator) -> dict[str, object]:
-        """``batch_size`` windows drawn uniformly with replacement."""
+    def sample(
+        self, batch_size: int, rng: np.random.Generator, shard: slice | None = None
+    ) -> dict[str, object]:
+        """``batch_size`` windows drawn uniformly with replacement; with ``shard``, only
+        those rows of the drawn batch are gathered (a process's part of a global batch: every
+        process draws the same windows from equal generators and takes its own rows)."""
         count = len(self)
         if count == 0:
             raise ValueError("WindowSampler.sample: no valid window (no expert-labelled data)")
-        return self.gather(rng.integers(0, count, size=batch_size))
+        ids = rng.integers(0, count, size=batch_size)
+        return self.gather(ids if shard is None else ids[shard])
 
     def steps_of(self, key: str) -> np.ndarray:
         """Every step's ``key`` observation, concatenated (for fitting a normaliser)."""

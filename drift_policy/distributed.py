@@ -1,0 +1,240 @@
+"""Data-parallel training (``DistributedDataParallel``) of adapted models, across rank changes.
+
+DDP registers a model's trainable parameters, with their gradient hooks and buckets, when it
+is constructed. A rank change (:func:`drift_policy.set_rank`), LoRA injection, merging or
+re-injection replaces trainable tensors, and the wrapper built before it keeps reducing the
+old ones: with ``find_unused_parameters=False`` the next forward fails ("Expected to have
+finished reduction in the prior iteration"), with ``True`` the new tensors are never averaged
+and the processes drift apart without an error (measured: effective weights 0.016 apart after
+two steps on two processes). So after every such change each process builds a fresh wrapper
+around the same module, with the same constructor settings; parameters keep their identity,
+so the optimizer (rebound by the change itself) and its state carry on exactly as in one
+process.
+
+    from drift_policy import distributed
+
+    ddp = distributed.wrap(model, device_ids=[local_rank])   # DDP that remembers its settings
+    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+    ...
+    ddp = distributed.set_rank(ddp, 256, optimizer=opt)     # same call on every process
+    ddp = distributed.inject_lora(ddp, 16, optimizer=opt)   # LoRA: injection, merge, re-injection
+    scheduler = drift_policy.RankScheduler(ddp.module, schedule, optimizer=opt)
+    scheduler.step()
+    ddp = distributed.rewrap(ddp)        # a fresh wrapper only if the trainable tensors changed
+
+Every call here takes a DDP wrapper or a plain module (it then acts on the module and returns
+it), so one training loop serves one process and many. A wrapper made by :func:`wrap` checks
+before each forward that its registered parameters are still the module's trainable ones and
+raises :class:`~drift_policy.StaleWrapperError` otherwise. A wrapper made elsewhere (your own
+``DistributedDataParallel(...)``, a launcher's) works too when you pass ``wrap_fn``, the
+function that wraps a module the way you do (``lambda m: DistributedDataParallel(m, ...)``).
+
+The wrapper's construction synchronises (collective calls: a shape check and a broadcast of
+the parameters and buffers from process 0), so every process must make the same changes in
+the same order.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import torch
+from torch import nn
+from torch.nn.parallel import DistributedDataParallel
+
+from drift_policy import (
+    Resplit,
+    StaleWrapperError,
+    lora_layers,
+    rebind_optimizer,
+)
+from drift_policy import inject_lora as _inject_lora
+from drift_policy import merge_lora as _merge_lora
+from drift_policy import set_lora_rank as _set_lora_rank
+from drift_policy import set_rank as _set_rank
+
+WrapFn = Callable[[nn.Module], nn.Module]
+
+_FACTORY = "_drift_wrap_fn"  # attributes a wrapper made here carries
+_REGISTERED = "_drift_registered"
+
+
+def unwrap(model: nn.Module) -> nn.Module:
+    """The module inside a DDP wrapper (``model.module``), or ``model`` itself."""
+    return model.module if isinstance(model, DistributedDataParallel) else model
+
+
+def trainable_parameters(module: nn.Module) -> tuple[nn.Parameter, ...]:
+    """The parameters DDP registers for ``module``: those with ``requires_grad``, each once,
+    in ``module.parameters()`` order, less those named in ``_ddp_params_and_buffers_to_ignore``
+    (DDP's own opt-out)."""
+    ignored = set(getattr(module, "_ddp_params_and_buffers_to_ignore", ()))
+    return tuple(p for n, p in module.named_parameters() if p.requires_grad and n not in ignored)
+
+
+def _adopt(ddp: nn.Module, wrap_fn: WrapFn) -> nn.Module:
+    """Record how ``ddp`` was made and what it registered, and install the staleness check."""
+    if not isinstance(ddp, DistributedDataParallel):
+        raise TypeError(f"wrap_fn must return a DistributedDataParallel, got {type(ddp).__name__}")
+    setattr(ddp, _FACTORY, wrap_fn)
+    setattr(ddp, _REGISTERED, trainable_parameters(ddp.module))
+    ddp.register_forward_pre_hook(_check_current)
+    return ddp
+
+
+def _check_current(ddp: nn.Module, args: Any) -> None:
+    if not is_current(ddp):
+        raise StaleWrapperError(
+            "this DistributedDataParallel wrapper was built for other trainable tensors than "
+            f"{type(ddp.module).__name__} holds now (a rank change or LoRA injection since): "
+            "use the wrapper drift_policy.distributed.set_rank / inject_lora / ... returned, "
+            "or call drift_policy.distributed.rewrap(ddp) after changing the model yourself"
+        )
+
+
+def wrap(module: nn.Module, **ddp_kwargs: Any) -> DistributedDataParallel:
+    """``DistributedDataParallel(module, **ddp_kwargs)`` that remembers its settings (so that
+    :func:`rewrap` rebuilds it the same way) and refuses to run once it is stale."""
+    factory = functools.partial(DistributedDataParallel, **ddp_kwargs)
+    return _adopt(factory(module), factory)  # type: ignore[return-value]
+
+
+def registered_parameters(ddp: nn.Module) -> tuple[nn.Parameter, ...]:
+    """The parameters a wrapper made by :func:`wrap` (or rebuilt by :func:`rewrap`)
+    registered when it was built."""
+    if not hasattr(ddp, _REGISTERED):
+        raise ValueError(
+            f"{type(ddp).__name__} was not made by drift_policy.distributed.wrap or rewrap: "
+            "what it registered is not recorded"
+        )
+    return getattr(ddp, _REGISTERED)
+
+
+def is_current(ddp: nn.Module) -> bool:
+    """Whether a wrapper made here still registers exactly the module's trainable
+    parameters (the same tensors, in the same order)."""
+    registered = registered_parameters(ddp)
+    now = trainable_parameters(ddp.module)
+    return len(registered) == len(now) and all(a is b for a, b in zip(registered, now, strict=True))
+
+
+def rewrap(model: nn.Module, wrap_fn: WrapFn | None = None, force: bool = False) -> nn.Module:
+    """The wrapper to train ``model``'s module with now: ``model`` itself if its registered
+    parameters are still the trainable ones (and not ``force``), else a fresh one around the
+    same module, made by ``wrap_fn`` or with the settings :func:`wrap` recorded.
+
+    A plain module (no wrapper) is returned as it is. Every process must call this at the
+    same point (building a wrapper is a collective operation).
+    """
+    if not isinstance(model, DistributedDataParallel):
+        return model
+    factory = wrap_fn if wrap_fn is not None else getattr(model, _FACTORY, None)
+    if factory is None:
+        raise ValueError(
+            "rewrap: this DistributedDataParallel was not made by drift_policy.distributed.wrap,"
+            " so its settings are unknown; pass wrap_fn=lambda m: DistributedDataParallel(m, "
+            "...) with your settings"
+        )
+    if not force and hasattr(model, _REGISTERED) and is_current(model):
+        return model
+    return _adopt(factory(model.module), factory)
+
+
+def set_rank(
+    model: nn.Module,
+    rank: int,
+    optimizer: torch.optim.Optimizer | None = None,
+    moments: str = "project",
+    force: bool = False,
+    wrap_fn: WrapFn | None = None,
+) -> nn.Module:
+    """:func:`drift_policy.set_rank` on the wrapped module, then :func:`rewrap`; returns
+    the wrapper to train with from now on."""
+    _set_rank(unwrap(model), rank, optimizer=optimizer, moments=moments, force=force)  # type: ignore[arg-type]
+    return rewrap(model, wrap_fn)
+
+
+def set_lora_rank(
+    model: nn.Module,
+    rank: int,
+    optimizer: torch.optim.Optimizer | None = None,
+    generator: torch.Generator | None = None,
+    wrap_fn: WrapFn | None = None,
+) -> nn.Module:
+    """:func:`drift_policy.set_lora_rank` (merge, then fresh adapters) on the wrapped module,
+    then :func:`rewrap`. Without ``generator`` the fresh ``down`` factors come from torch's
+    global generator: seed it alike on every process (the new wrapper broadcasts process 0's
+    values anyway)."""
+    _set_lora_rank(unwrap(model), rank, optimizer, generator)
+    return rewrap(model, wrap_fn)
+
+
+def inject_lora(
+    model: nn.Module,
+    rank: int,
+    alpha: float = 1.0,
+    layers: Sequence[type[nn.Module]] = (nn.Conv1d,),
+    exclude: Sequence[str] = (),
+    train_bias: bool = True,
+    generator: torch.Generator | None = None,
+    optimizer: torch.optim.Optimizer | None = None,
+    wrap_fn: WrapFn | None = None,
+) -> nn.Module:
+    """:func:`drift_policy.inject_lora` on the wrapped module, then :func:`rewrap`.
+
+    With ``optimizer``, each adapted layer's plain weight leaves it and the layer's ``up``
+    and ``down`` take its place in its param group, with fresh state (the bias stays, with
+    its state): what the paper's D(L) does at the switch to online adaptation.
+    """
+    module = unwrap(model)
+    before = {n: m.weight for n, m in module.named_modules() if isinstance(m, tuple(layers))}
+    _inject_lora(module, rank, alpha, layers, exclude, train_bias, generator)
+    if optimizer is not None:
+        changes = [
+            Resplit(
+                layer,
+                name,
+                layer.max_rank,
+                layer.current_rank,
+                {"weight": before[name]},
+                layer.trainable_tensors(),
+            )
+            for name, layer in lora_layers(module)
+            if name in before
+        ]
+        rebind_optimizer(optimizer, changes, moments="reset")
+    return rewrap(model, wrap_fn)
+
+
+def merge_lora(
+    model: nn.Module,
+    optimizer: torch.optim.Optimizer | None = None,
+    wrap_fn: WrapFn | None = None,
+) -> nn.Module:
+    """:func:`drift_policy.merge_lora` on the wrapped module, then :func:`rewrap`.
+
+    With ``optimizer``, each layer's ``up`` and ``down`` leave it and the merged plain weight
+    (trainable again) takes their place, with fresh state.
+    """
+    module = unwrap(model)
+    found = lora_layers(module)
+    old = {name: (layer, layer.trainable_tensors()) for name, layer in found}
+    _merge_lora(module)
+    if optimizer is not None:
+        plain = dict(module.named_modules())
+        changes = [
+            Resplit(
+                layer,
+                name,
+                layer.current_rank,
+                layer.max_rank,
+                tensors,
+                {"weight": plain[name].weight},
+            )
+            for name, (layer, tensors) in old.items()
+            if name in plain
+        ]
+        rebind_optimizer(optimizer, changes, moments="reset")
+    return rewrap(model, wrap_fn)
