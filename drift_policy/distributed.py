@@ -120,23 +120,34 @@ def is_current(ddp: nn.Module) -> bool:
     return len(registered) == len(now) and all(a is b for a, b in zip(registered, now, strict=True))
 
 
+def _factory(model: nn.Module, wrap_fn: WrapFn | None, caller: str) -> WrapFn | None:
+    """How to rebuild ``model``'s wrapper (None for a plain module), checked before anything
+    changes."""
+    if not isinstance(model, DistributedDataParallel):
+        return None
+    factory = wrap_fn if wrap_fn is not None else getattr(model, _FACTORY, None)
+    if factory is None:
+        raise ValueError(
+            f"{caller}: this DistributedDataParallel was not made by "
+            "drift_policy.distributed.wrap, so its settings are unknown; pass "
+            "wrap_fn=lambda m: DistributedDataParallel(m, ...) with your settings"
+        )
+    return factory
+
+
 def rewrap(model: nn.Module, wrap_fn: WrapFn | None = None, force: bool = False) -> nn.Module:
     """The wrapper to train ``model``'s module with now: ``model`` itself if its registered
     parameters are still the trainable ones (and not ``force``), else a fresh one around the
-    same module, made by ``wrap_fn`` or with the settings :func:`wrap` recorded.
+    same module, made by ``wrap_fn`` or with the settings :func:`wrap` recorded. (A wrapper
+    made elsewhere, whose registration is unknown, is always rebuilt, by ``wrap_fn``; the
+    new one is tracked from then on.)
 
     A plain module (no wrapper) is returned as it is. Every process must call this at the
     same point (building a wrapper is a collective operation).
     """
-    if not isinstance(model, DistributedDataParallel):
-        return model
-    factory = wrap_fn if wrap_fn is not None else getattr(model, _FACTORY, None)
+    factory = _factory(model, wrap_fn, "rewrap")
     if factory is None:
-        raise ValueError(
-            "rewrap: this DistributedDataParallel was not made by drift_policy.distributed.wrap,"
-            " so its settings are unknown; pass wrap_fn=lambda m: DistributedDataParallel(m, "
-            "...) with your settings"
-        )
+        return model
     if not force and hasattr(model, _REGISTERED) and is_current(model):
         return model
     return _adopt(factory(model.module), factory)
@@ -152,8 +163,9 @@ def set_rank(
 ) -> nn.Module:
     """:func:`drift_policy.set_rank` on the wrapped module, then :func:`rewrap`; returns
     the wrapper to train with from now on."""
+    factory = _factory(model, wrap_fn, "set_rank")
     _set_rank(unwrap(model), rank, optimizer=optimizer, moments=moments, force=force)  # type: ignore[arg-type]
-    return rewrap(model, wrap_fn)
+    return rewrap(model, factory)
 
 
 def set_lora_rank(
@@ -167,8 +179,9 @@ def set_lora_rank(
     then :func:`rewrap`. Without ``generator`` the fresh ``down`` factors come from torch's
     global generator: seed it alike on every process (the new wrapper broadcasts process 0's
     values anyway)."""
+    factory = _factory(model, wrap_fn, "set_lora_rank")
     _set_lora_rank(unwrap(model), rank, optimizer, generator)
-    return rewrap(model, wrap_fn)
+    return rewrap(model, factory)
 
 
 def inject_lora(
@@ -188,6 +201,7 @@ def inject_lora(
     and ``down`` take its place in its param group, with fresh state (the bias stays, with
     its state): what the paper's D(L) does at the switch to online adaptation.
     """
+    factory = _factory(model, wrap_fn, "inject_lora")
     module = unwrap(model)
     before = {n: m.weight for n, m in module.named_modules() if isinstance(m, tuple(layers))}
     _inject_lora(module, rank, alpha, layers, exclude, train_bias, generator)
@@ -205,7 +219,7 @@ def inject_lora(
             if name in before
         ]
         rebind_optimizer(optimizer, changes, moments="reset")
-    return rewrap(model, wrap_fn)
+    return rewrap(model, factory)
 
 
 def merge_lora(
@@ -218,6 +232,7 @@ def merge_lora(
     With ``optimizer``, each layer's ``up`` and ``down`` leave it and the merged plain weight
     (trainable again) takes their place, with fresh state.
     """
+    factory = _factory(model, wrap_fn, "merge_lora")
     module = unwrap(model)
     found = lora_layers(module)
     old = {name: (layer, layer.trainable_tensors()) for name, layer in found}
@@ -237,4 +252,4 @@ def merge_lora(
             if name in plain
         ]
         rebind_optimizer(optimizer, changes, moments="reset")
-    return rewrap(model, wrap_fn)
+    return rewrap(model, factory)

@@ -17,6 +17,7 @@ The modules, from the driver down:
   counters, checkpoints and the resume protocol;
 - :mod:`~drift_policy.dagger.rollout`, :mod:`~drift_policy.dagger.evaluation`,
   :mod:`~drift_policy.dagger.history`, :mod:`~drift_policy.dagger.gate`: acting in the env;
+- :mod:`~drift_policy.dagger.world`: the processes of a run (one, or torchrun's);
 - :mod:`~drift_policy.dagger.windows`, :mod:`~drift_policy.dagger.store`,
   :mod:`~drift_policy.dagger.metrics`, :mod:`~drift_policy.dagger.seeds`: data and records.
 
@@ -35,7 +36,7 @@ except ImportError as error:
 
 from drift_policy.dagger.algorithms import ALGORITHMS, Algorithm, get_algorithm
 from drift_policy.dagger.config import DaggerConfig
-from drift_policy.dagger.evaluation import EvalResult, evaluate
+from drift_policy.dagger.evaluation import EvalResult, evaluate, evaluate_waves
 from drift_policy.dagger.gate import (
     ExpertGate,
     GateDecision,
@@ -48,6 +49,7 @@ from drift_policy.dagger.rollout import ActionScale, RolloutConfig, run_rollout
 from drift_policy.dagger.state import RunState
 from drift_policy.dagger.store import EpisodeSource, EpisodeStore, RolloutEpisode
 from drift_policy.dagger.windows import WindowSampler, valid_window_starts
+from drift_policy.dagger.world import World
 
 __all__ = [
     "ALGORITHMS",
@@ -65,8 +67,10 @@ __all__ = [
     "RolloutEpisode",
     "RunState",
     "WindowSampler",
+    "World",
     "cosine_similarity",
     "evaluate",
+    "evaluate_waves",
     "get_algorithm",
     "paper_cos_threshold",
     "read_metrics",

@@ -1,9 +1,10 @@
-"""Evaluation of the learner alone on fixed seeds, batched through a Gymnasium vector env."""
+"""Evaluation of the learner alone on fixed seeds, batched through a Gymnasium vector env, on
+one process or split across several."""
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 import gymnasium as gym
 import numpy as np
@@ -11,6 +12,7 @@ import numpy as np
 from drift_policy.dagger.history import ObservationHistory, flatten_observation
 from drift_policy.dagger.metrics import DurationStats, task_durations
 from drift_policy.dagger.rollout import Actor
+from drift_policy.dagger.world import World
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,3 +111,33 @@ def evaluate(
         successes += wave_successes
         durations += wave_durations
     return EvalResult(tuple(int(s) for s in seeds), tuple(successes), tuple(durations))
+
+
+def evaluate_waves(
+    envs: gym.vector.VectorEnv | None,
+    actor_for: Callable[[int], Actor],
+    seeds: Sequence[int],
+    obs_names: Mapping[str, str],
+    obs_horizon: int,
+    width: int,
+    world: World | None = None,
+) -> EvalResult:
+    """:func:`evaluate` one wave of ``width`` seeds at a time, each wave with its own actor
+    ``actor_for(first seed of the wave)`` (an actor whose sampling noise is seeded by that
+    seed), so that an episode's outcome depends on its wave alone, not on the waves before.
+
+    Under several processes (``world``) process k runs waves k, k + N, ... and the outcomes
+    are gathered on every process, in seed order: the same result as one process computes on
+    the same seeds. ``envs`` (``width`` sub-envs) may be None on a process that runs no
+    wave.
+    """
+    world = World.single() if world is None else world
+    all_waves = waves(seeds, width)
+    mine = {}
+    for index in range(world.rank, len(all_waves), world.size):
+        if envs is None or envs.num_envs != width:
+            raise ValueError(f"evaluate_waves: need a vector env of {width} sub-envs, got {envs}")
+        wave = all_waves[index]
+        mine[index] = evaluate(envs, actor_for(wave[0]), wave, obs_names, obs_horizon)
+    parts = {i: part for gathered in world.gather(mine) for i, part in gathered.items()}
+    return EvalResult.join([parts[i] for i in range(len(all_waves))])

@@ -59,7 +59,7 @@ from tqdm import tqdm
 
 from drift_policy.dagger import resume, seeds
 from drift_policy.dagger.config import DaggerConfig
-from drift_policy.dagger.evaluation import EvalResult, evaluate, waves
+from drift_policy.dagger.evaluation import evaluate_waves
 from drift_policy.dagger.metrics import MetricsLog, duration_fields, summarize
 from drift_policy.dagger.rollout import Actor, Expert, RolloutConfig, run_rollout
 from drift_policy.dagger.state import RunState
@@ -276,17 +276,14 @@ class DaggerRunner:
         )
         if self._eval_envs is None:
             self._eval_envs = self.make_eval_envs()
-        all_waves = waves(eval_seeds, self._eval_envs.num_envs)
-        mine = {}
-        for index in range(self.world.rank, len(all_waves), self.world.size):
-            wave = all_waves[index]
-            generator = torch.Generator(device=self.device).manual_seed(wave[0])
-            mine[index] = evaluate(
-                self._eval_envs, self.actor(generator), wave, self.obs_names,
-                self.policy.obs_horizon,
-            )  # fmt: skip
-        parts = {i: part for gathered in self.world.gather(mine) for i, part in gathered.items()}
-        result = EvalResult.join([parts[i] for i in range(len(all_waves))])
+
+        def actor_for(first_seed: int) -> Actor:
+            return self.actor(torch.Generator(device=self.device).manual_seed(first_seed))
+
+        result = evaluate_waves(
+            self._eval_envs, actor_for, eval_seeds, self.obs_names, self.policy.obs_horizon,
+            self._eval_envs.num_envs, self.world,
+        )  # fmt: skip
         return {
             "eval_success_rate": result.success_rate,
             **duration_fields(result.durations, result.successes, "eval_"),
