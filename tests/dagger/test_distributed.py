@@ -15,6 +15,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -258,6 +259,25 @@ def test_torchrun_refuses_a_batch_that_does_not_divide(tmp_path):
     assert not (run_dir / "metrics.jsonl").exists() and not (tmp_path / "demos").exists()
 
 
+def _kill_job(pid: int) -> None:
+    """SIGKILL torchrun's agent and every process under it: its workers run in sessions of
+    their own, so killing the agent (or its process group) alone would leave them running."""
+    children: dict[int, list[int]] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            parent = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            continue
+        children.setdefault(parent, []).append(int(stat.parent.name))
+    job, todo = [], [pid]
+    while todo:
+        job.append(todo.pop())
+        todo += children.get(job[-1], [])
+    for member in job:
+        with contextlib.suppress(ProcessLookupError):  # ended already
+            os.kill(member, signal.SIGKILL)
+
+
 def _weights(run_dir: Path) -> dict:
     return torch.load(run_dir / "checkpoint.pt", weights_only=False)["trainer"]["policy"]
 
@@ -291,7 +311,6 @@ def test_torchrun_smoke_run_killed_resumes_to_the_uninterrupted_run(tmp_path, al
             env=env,
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
-            start_new_session=True,  # its own process group: the agent and its workers
         )
         metrics = killed / "metrics.jsonl"
         deadline = time.monotonic() + 300
@@ -301,7 +320,7 @@ def test_torchrun_smoke_run_killed_resumes_to_the_uninterrupted_run(tmp_path, al
             time.sleep(0.05)
         time.sleep(0.3)
         if job.poll() is None:
-            os.killpg(job.pid, signal.SIGKILL)
+            _kill_job(job.pid)
             kills += 1
         job.wait()
     assert kills >= 1
