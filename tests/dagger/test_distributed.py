@@ -341,3 +341,19 @@ def test_torchrun_smoke_run_killed_resumes_to_the_uninterrupted_run(tmp_path, al
     assert wa.keys() == wb.keys()
     for name, tensor in wa.items():
         torch.testing.assert_close(wb[name], tensor, rtol=0, atol=0, msg=name)
+
+
+def test_a_checkpoint_resumes_with_its_number_of_processes(tmp_path):
+    from drift_policy.dagger import resume
+
+    resume.check_world_size({"world_size": 2}, 2, tmp_path)
+    resume.check_world_size({}, 1, tmp_path)  # a checkpoint from before: one process
+    with pytest.raises(
+        ValueError, match=r"trained by 2 process\(es\); it resumes only with 2, not 4"
+    ):
+        resume.check_world_size({"world_size": 2}, 4, tmp_path)
+    # Without torchrun's variables (or with one process): the single process, no group.
+    assert World.from_environment("cpu", environ={}) == World.single()
+    assert World.from_environment("cpu", environ={"WORLD_SIZE": "1", "RANK": "0"}).size == 1
+    assert World(1, 2, 1, "nccl").device("cuda") == torch.device("cuda", 1)
+    assert World.single().device("cuda:3") == torch.device("cuda", 3)
