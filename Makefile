@@ -5,11 +5,21 @@ VENV ?= .venv
 TORCH_SPEC ?= torch==2.13.0
 EXTRAS ?= data,policy,placo,dev
 PYTEST_ARGS ?=
+# A second environment for the tests marked `vision` (torchvision's ResNet-18 encoder).
+# torchvision's compiled operators must come from the build of the torch beside them, and
+# PyPI's torchvision links the CUDA torch: beside the CPU torch above it does not import. So
+# this environment takes a CUDA pair (it runs on the CPU; 5.5 GB, about a minute from disk).
+VISION_VENV ?= .venv-vision
+VISION_TORCH_SPEC ?= torch==2.14.1 torchvision==0.29.1
+VISION_EXTRAS ?= policy,vision,dev
 
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+VISION_BIN := $(VISION_VENV)/bin
+VISION_STAMP := $(VISION_VENV)/.installed
 
-.PHONY: venv test test-fast lint format demo expert-demo bench bench-rank clean
+.PHONY: venv venv-vision test test-fast test-vision lint format demo expert-demo bench bench-rank \
+	clean
 
 $(STAMP): pyproject.toml Makefile
 	$(PYTHON) -m venv $(VENV)
@@ -18,11 +28,26 @@ $(STAMP): pyproject.toml Makefile
 	$(BIN)/python -m pip install -q -e ".[$(EXTRAS)]"
 	touch $(STAMP)
 
+$(VISION_STAMP): pyproject.toml Makefile
+	$(PYTHON) -m venv $(VISION_VENV)
+	$(VISION_BIN)/python -m pip install -q --upgrade pip
+	$(VISION_BIN)/python -m pip install -q $(VISION_TORCH_SPEC)
+	$(VISION_BIN)/python -m pip install -q -e ".[$(VISION_EXTRAS)]"
+	touch $(VISION_STAMP)
+
 venv: $(STAMP)
 
-## The whole test suite, slow tests included (what CI runs).
-test: $(STAMP)
-	$(BIN)/python -m pytest -n 2 $(PYTEST_ARGS)
+venv-vision: $(VISION_STAMP)
+
+## The whole test suite, slow tests included (what CI runs): everything but the tests marked
+## `vision` in .venv, then those in .venv-vision (where a missing torchvision fails them).
+test: $(STAMP) $(VISION_STAMP)
+	$(BIN)/python -m pytest -n 2 -m "not vision" $(PYTEST_ARGS)
+	DRIFT_REQUIRE_VISION=1 $(VISION_BIN)/python -m pytest -m vision $(PYTEST_ARGS)
+
+## Only the tests marked `vision`, in .venv-vision.
+test-vision: $(VISION_STAMP)
+	DRIFT_REQUIRE_VISION=1 $(VISION_BIN)/python -m pytest -m vision $(PYTEST_ARGS)
 
 ## Everything but the slow tests.
 test-fast: $(STAMP)
@@ -52,4 +77,4 @@ bench-rank: $(STAMP)
 	$(BIN)/python benchmarks/rank_step.py --preset cpu
 
 clean:
-	rm -rf $(VENV) build dist .pytest_cache
+	rm -rf $(VENV) $(VISION_VENV) build dist .pytest_cache

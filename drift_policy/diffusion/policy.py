@@ -18,6 +18,14 @@ opening, which follows the last gripper command, keeps the policy from copying i
 command (the "copycat" failure of behaviour cloning from proprioception): on the MVS pick and
 place task a policy that saw it started closing the gripper in mid-air and never succeeded.
 
+Images (``obs_shapes`` entries ``(C, H, W)``, uint8 or float in [0, 1]) are scaled to [-1, 1]
+and, with ``crop_shape=(h, w)``, cropped as Chi et al. do: at random positions (one per frame,
+drawn with the ``generator`` of ``compute_loss``) in training mode, at the centre in
+evaluation mode, so call ``policy.eval()`` (or use the EMA copy, always in eval mode) before
+acting. ``image_encoder="cnn"`` is the small GroupNorm CNN written here, ``"resnet18"``
+torchvision's ResNet-18 with GroupNorm (the paper's; the ``vision`` extra); both pool with a
+spatial softmax by default.
+
 The U-Net is ``policy.noise_net``; rank modulation is applied to it
 (``drift_policy.modulate(policy.noise_net)``). Use :class:`drift_policy.diffusion.EMA` for the
 averaged weights used at evaluation.
@@ -33,7 +41,8 @@ import torch.nn.functional as F
 from diffusers import DDIMScheduler, DDPMScheduler
 from torch import Tensor, nn
 
-from drift_policy.diffusion.encoders import ObservationEncoder
+from drift_policy.diffusion.augment import crop_size
+from drift_policy.diffusion.encoders import IMAGE_ENCODERS, POOLS, ObservationEncoder
 from drift_policy.diffusion.normalizer import RangeNormalizer, normalize_image
 from drift_policy.diffusion.unet import ConditionalUnet1D
 from drift_policy.exceptions import PolicyInputError
@@ -56,7 +65,11 @@ class PolicyConfig:
     num_inference_steps: int = 10
     state_feature_dim: int | None = None
     image_feature_dim: int = 64
-    image_widths: Sequence[int] = (32, 64, 128)
+    image_encoder: str = "cnn"  # "cnn" (ImageEncoder) or "resnet18" (needs the vision extra)
+    image_widths: Sequence[int] = (32, 64, 128)  # the "cnn" encoder's stage widths
+    image_pool: str = "spatial_softmax"  # or "avg"
+    image_keypoints: int = 32  # spatial-softmax keypoints
+    crop_shape: Sequence[int] | None = None  # (height, width): random crop in training
     action_reference: str | None = None
     relative_action_dims: Sequence[int] | None = None
     hidden_state_dims: Mapping[str, Sequence[int]] | None = None
@@ -104,6 +117,29 @@ class PolicyConfig:
                     f"PolicyConfig: hidden_state_dims[{key!r}] = {tuple(dims)!r} needs a state "
                     f"observation and indices within its shape, got shape {shape or 'no such key'}"
                 )
+        if self.image_encoder not in IMAGE_ENCODERS:
+            raise ValueError(
+                f"PolicyConfig: image_encoder must be one of {IMAGE_ENCODERS}, "
+                f"got {self.image_encoder!r}"
+            )
+        if self.image_pool not in POOLS:
+            raise ValueError(
+                f"PolicyConfig: image_pool must be one of {POOLS}, got {self.image_pool!r}"
+            )
+        if self.crop_shape is not None:
+            try:
+                crop = crop_size(tuple(self.crop_shape))
+            except (TypeError, ValueError):
+                raise ValueError(
+                    f"PolicyConfig: crop_shape must be (height, width) of positive ints, got "
+                    f"{self.crop_shape!r}"
+                ) from None
+            for key, shape in self.obs_shapes.items():
+                if len(shape) == 3 and (crop[0] > shape[1] or crop[1] > shape[2]):
+                    raise ValueError(
+                        f"PolicyConfig: crop_shape {crop} exceeds image {key!r} of shape "
+                        f"{tuple(shape)}"
+                    )
         if self.num_inference_steps > self.num_train_timesteps:
             raise ValueError(
                 f"PolicyConfig: num_inference_steps {self.num_inference_steps} exceeds "
@@ -135,6 +171,10 @@ class DiffusionPolicy(nn.Module):
             state_feature_dim=config.state_feature_dim,
             image_feature_dim=config.image_feature_dim,
             image_widths=config.image_widths,
+            image_encoder=config.image_encoder,
+            image_pool=config.image_pool,
+            image_keypoints=config.image_keypoints,
+            crop_shape=config.crop_shape,
         )
         self.noise_net = ConditionalUnet1D(
             config.action_dim,
@@ -211,7 +251,11 @@ class DiffusionPolicy(nn.Module):
             action = action - reference
         self.normalizer.fit({"action": action, **states})
 
-    def _encode(self, obs: Mapping[str, Tensor]) -> Tensor:
+    def _encode(
+        self, obs: Mapping[str, Tensor], generator: torch.Generator | None = None
+    ) -> Tensor:
+        """Normalised states and images through the observation encoder; images are cropped
+        there (random positions from ``generator`` in training mode, the centre in eval)."""
         if not isinstance(obs, Mapping):
             raise PolicyInputError(
                 f"observations must be a dict of tensors, got {type(obs).__name__}"
@@ -224,7 +268,7 @@ class DiffusionPolicy(nn.Module):
             prepared[key] = self.normalizer.normalize(key, obs[key].to(device).float()) * visible
         for key in self.image_keys:
             prepared[key] = normalize_image(obs[key].to(device))
-        return self.obs_encoder(prepared)
+        return self.obs_encoder(prepared, generator)
 
     def compute_loss(
         self, batch: Mapping[str, object], generator: torch.Generator | None = None
@@ -250,7 +294,7 @@ class DiffusionPolicy(nn.Module):
         if not torch.isfinite(action).all():
             raise PolicyInputError("compute_loss: action holds NaN or infinite values")
         obs = batch["obs"]
-        cond = self._encode(obs)  # type: ignore[arg-type]
+        cond = self._encode(obs, generator)  # type: ignore[arg-type]
         if action.shape[0] != cond.shape[0]:
             raise PolicyInputError(
                 f"compute_loss: {action.shape[0]} actions but {cond.shape[0]} observations"
@@ -289,7 +333,7 @@ class DiffusionPolicy(nn.Module):
             for k, v in obs_history.items()
         )
         obs = {k: v.unsqueeze(0) for k, v in obs_history.items()} if single else obs_history
-        cond = self._encode(obs)
+        cond = self._encode(obs, generator)
         device = cond.device
         sample = torch.randn(
             (cond.shape[0], cfg.pred_horizon, cfg.action_dim), generator=generator, device=device
