@@ -105,7 +105,7 @@ class _ResBlock2d(nn.Module):
         self.body = nn.Sequential(
             nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False),
             nn.GroupNorm(groups, c_out),
-            nn.Mish(),
+            nn.ReLU(inplace=True),
             nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False),
             nn.GroupNorm(groups, c_out),
         )
@@ -116,7 +116,7 @@ class _ResBlock2d(nn.Module):
                 nn.Conv2d(c_in, c_out, 1, stride, bias=False), nn.GroupNorm(groups, c_out)
             )
         )
-        self.act = nn.Mish()
+        self.act = nn.ReLU(inplace=True)
 
     def forward(self, x: Tensor) -> Tensor:
         return self.act(self.body(x) + self.skip(x))
@@ -128,7 +128,9 @@ class ImageEncoder(nn.Module):
     and a linear map to ``out_dim``. Expects images scaled to [-1, 1].
 
     The stem halves the resolution at once (as ResNets' stems do): a full-resolution first
-    block costs most of the encoder's time for little gain on 84x84 crops.
+    block costs most of the encoder's time for little gain on 84x84 crops. ReLU, as in
+    ResNets, not the U-Net's Mish: measured on 128 84x84 crops (widths (16, 32), one thread,
+    forward and backward), Mish made the encoder 1.4x slower (411 against 293 ms).
     """
 
     def __init__(
@@ -152,7 +154,7 @@ class ImageEncoder(nn.Module):
         self.stem = nn.Sequential(
             nn.Conv2d(in_channels, widths[0], 3, 2, 1, bias=False),
             nn.GroupNorm(groups, widths[0]),
-            nn.Mish(),
+            nn.ReLU(inplace=True),
         )
         blocks = []
         for a, b in zip([widths[0], *widths[:-1]], widths, strict=True):
