@@ -40,13 +40,14 @@ def test_crop_size_accepts_int_and_pairs_and_names_bad_values():
 
 def test_center_crop_is_the_centre_window_and_deterministic():
     images = _position_images(3, 2)
-    out = center_crop(images, (16, 18))
-    assert out.shape == (3, 2, 2, 16, 18)
+    out = center_crop(images, (15, 17))
+    assert out.shape == (3, 2, 2, 15, 17)
+    # An odd margin leaves the extra row or column at the bottom and right.
     top, left = _offsets(out)
-    assert torch.all(top == (H - 16) // 2) and torch.all(left == (W - 18) // 2)
-    assert torch.equal(out, images[..., 2:18, 3:21])
-    # The crop is a window of the input, pixel for pixel, for every frame.
-    assert torch.equal(center_crop(images, (16, 18)), out)
+    assert torch.all(top == 2) and torch.all(left == 3)
+    assert torch.equal(out, images[..., 2:17, 3:20])
+    assert torch.equal(center_crop(images, (16, 18)), images[..., 2:18, 3:21])
+    assert torch.equal(center_crop(images, (15, 17)), out)
 
 
 def test_random_crop_windows_are_exact_in_bounds_and_cover_every_position():
@@ -201,7 +202,8 @@ def test_policy_crops_at_random_in_training_and_at_the_centre_in_eval():
 
 
 def test_policy_config_checks_the_crop():
-    with pytest.raises(ValueError, match="crop_shape"):
-        _pixel_policy(crop_shape=(30, 20))
-    with pytest.raises(ValueError, match="crop_shape"):
-        _pixel_policy(crop_shape=(20,))
+    shapes = {"agent_pos": (3,), "viewpoint": (3, 24, 24)}
+    for bad in [(30, 20), (20, 25), (20,), (0, 20), 20.0]:
+        with pytest.raises(ValueError, match="crop_shape"):
+            PolicyConfig(action_dim=3, obs_shapes=shapes, crop_shape=bad)
+    assert PolicyConfig(action_dim=3, obs_shapes=shapes, crop_shape=(24, 20)).crop_shape == (24, 20)
