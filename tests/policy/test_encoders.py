@@ -7,7 +7,6 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import textwrap
 from pathlib import Path
 
 import pytest
@@ -124,39 +123,7 @@ def test_resnet18_gn_does_not_depend_on_the_batch(torchvision):
 # -- errors when torchvision is missing or does not load -----------------------------------
 
 
-def _run(code: str, extra_path: Path | None = None) -> subprocess.CompletedProcess:
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    if extra_path is not None:
-        env["PYTHONPATH"] = str(extra_path)
-    return subprocess.run(
-        [sys.executable, "-c", textwrap.dedent(code)],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-        env=env,
-        timeout=300,
-    )
-
-
-def test_missing_torchvision_names_the_vision_extra():
-    result = _run(
-        """
-        import sys
-        sys.modules["torchvision"] = None  # as if not installed
-        from drift_policy.diffusion import DiffusionPolicy, PolicyConfig
-        config = PolicyConfig(action_dim=2, obs_shapes={"cam": (3, 32, 32)},
-                              image_encoder="resnet18")
-        try:
-            DiffusionPolicy(config)
-        except ImportError as error:
-            print("ERROR:", error)
-        """
-    )
-    assert result.returncode == 0, result.stderr
-    assert 'not installed: pip install "drift-mvs[vision]"' in result.stdout
-
-
-def test_torchvision_that_does_not_load_gets_a_clear_error(tmp_path):
+def test_missing_or_broken_torchvision_gets_an_error_that_says_what_to_install(tmp_path):
     # A torchvision whose import fails the way PyPI's 0.28.0 does beside the CPU torch 2.13.0.
     package = tmp_path / "torchvision"
     package.mkdir()
@@ -166,21 +133,30 @@ def test_torchvision_that_does_not_load_gets_a_clear_error(tmp_path):
     meta = tmp_path / "torchvision-0.28.0.dist-info"
     meta.mkdir()
     (meta / "METADATA").write_text("Metadata-Version: 2.1\nName: torchvision\nVersion: 0.28.0\n")
-    result = _run(
-        """
-        from drift_policy.diffusion.encoders import ResNet18Encoder
-        try:
-            ResNet18Encoder()
-        except ImportError as error:
-            print("ERROR:", error)
-        """,
-        extra_path=tmp_path,
+    code = f"""
+import sys
+sys.modules["torchvision"] = None  # first: as if not installed
+from drift_policy.diffusion import DiffusionPolicy, PolicyConfig
+config = PolicyConfig(action_dim=2, obs_shapes={{"cam": (3, 32, 32)}}, image_encoder="resnet18")
+for case in ("missing", "broken"):
+    try:
+        DiffusionPolicy(config)
+    except ImportError as error:
+        print(case.upper(), error)
+    sys.modules.pop("torchvision", None)
+    sys.path.insert(0, {str(tmp_path)!r})  # then: the broken install
+"""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    result = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, env=env, timeout=300
     )
     assert result.returncode == 0, result.stderr
-    out = result.stdout
-    assert "torchvision 0.28.0 is installed but does not import beside torch" in out
-    assert "operator torchvision::nms does not exist" in out
-    assert "pip install torch==2.14.1 torchvision==0.29.1" in out
+    missing, broken = result.stdout.splitlines()
+    assert missing.startswith("MISSING") and broken.startswith("BROKEN")
+    assert 'needs torchvision, which is not installed: pip install "drift-mvs[vision]"' in missing
+    assert "torchvision 0.28.0 is installed but does not import beside torch" in broken
+    assert "operator torchvision::nms does not exist" in broken
+    assert "pip install torch==2.14.1 torchvision==0.29.1" in broken
 
 
 def test_policy_config_names_bad_image_settings():
