@@ -43,11 +43,11 @@ venv-vision: $(VISION_STAMP)
 ## `vision` in .venv, then those in .venv-vision (where a missing torchvision fails them).
 test: $(STAMP) $(VISION_STAMP)
 	$(BIN)/python -m pytest -n 2 -m "not vision" $(PYTEST_ARGS)
-	DRIFT_REQUIRE_VISION=1 $(VISION_BIN)/python -m pytest -m vision $(PYTEST_ARGS)
+	DRIFT_REQUIRE_VISION=1 $(VISION_BIN)/python -m pytest -n 2 -m vision $(PYTEST_ARGS)
 
 ## Only the tests marked `vision`, in .venv-vision.
 test-vision: $(VISION_STAMP)
-	DRIFT_REQUIRE_VISION=1 $(VISION_BIN)/python -m pytest -m vision $(PYTEST_ARGS)
+	DRIFT_REQUIRE_VISION=1 $(VISION_BIN)/python -m pytest -n 2 -m vision $(PYTEST_ARGS)
 
 ## Everything but the slow tests.
 test-fast: $(STAMP)
