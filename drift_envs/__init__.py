@@ -18,7 +18,7 @@ from drift_envs.errors import (  # noqa: E402
 )
 from drift_envs.experts import make_expert  # noqa: E402
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 MAX_EPISODE_STEPS = 500
 

@@ -38,7 +38,7 @@ from drift_policy.modulation import (
 from drift_policy.optim import rebind_optimizer
 from drift_policy.schedules import RankSchedule, RankScheduler
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 __all__ = [
     "AlreadyModulatedError",

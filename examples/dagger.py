@@ -49,8 +49,11 @@ GPU or machine".
 Presets (``--show-config`` prints one resolved): ``smoke`` (seconds; the tests run it),
 ``demo`` (a few minutes: what ``make demo`` runs), ``cpu`` (a real run for a 2-core machine:
 state observations, a (32, 64, 128) U-Net whose largest layer rank is 128, r_min = 16),
-``cpu-large`` (as ``cpu`` with the (128, 256, 512) U-Net and r_min = r_max / 8) and ``paper``
-(the paper's sizes, for a GPU).
+``cpu-large`` (as ``cpu`` with the (128, 256, 512) U-Net and r_min = r_max / 8),
+``cpu-pixels`` (as ``cpu`` from the arm camera's image and agent_pos, a small GroupNorm CNN,
+40 online iterations) and ``paper`` (the paper's setting, for a GPU: RGB and agent_pos through
+a ResNet-18 with GroupNorm, the (512, 1024, 2048) U-Net, r_min 256, batch 256; pick and place
+100 demonstrations, 100 epochs, 100 iterations, microwave 75, 35, 100).
 
 torch, MuJoCo and drift are imported inside the functions that use them, after the command
 line is parsed, so that ``--help`` answers at once.
@@ -86,6 +89,7 @@ Task = collect_demos.Task
 Obs = Literal["state", "pixels_agent_pos"]
 Decay = Literal["linear", "cosine", "sigmoid", "exponential", "none"]
 GateMode = Literal["thresholds", "paper"]
+ImageEncoderName = Literal["cnn", "resnet18"]
 GateOn = Literal["targets", "motions"]
 Split = Literal["validation", "test"]
 
@@ -143,9 +147,12 @@ class Preset:
     eval_batch: int = 10  # evaluation episodes stepped together (one batched policy call)
     max_episode_steps: int | None = None  # None: the task's 500
     successful_demos_only: bool = True  # False for episodes cut too short to succeed
+    obs: Obs = "state"  # what the learner sees (--obs overrides it)
     image_size: int = 96  # square viewpoint images (pixel observations)
-    image_widths: tuple[int, ...] = (32, 64, 128)  # the image encoder's widths
+    image_encoder: ImageEncoderName = "cnn"  # "resnet18": torchvision's, GroupNorm (vision extra)
+    image_widths: tuple[int, ...] = (32, 64, 128)  # the "cnn" encoder's widths
     image_feature_dim: int = 64
+    crop: int | None = None  # square random crop in training, centre crop when acting
 
     def __post_init__(self) -> None:
         cli.check_types(self)
@@ -166,6 +173,8 @@ class Preset:
             raise ValueError(f"Preset.r_min must be >= 1, got {self.r_min}")
         if self.decay in ("sigmoid", "exponential") and not (self.tau and self.tau > 0):
             raise ValueError(f"Preset: the {self.decay} decay needs tau > 0, got {self.tau}")
+        if self.crop is not None and not 1 <= self.crop <= self.image_size:
+            raise ValueError(f"Preset.crop must be in [1, image_size], got {self.crop}")
         if not -1 <= self.gate_cos <= 1:
             raise ValueError(f"Preset.gate_cos must be in [-1, 1], got {self.gate_cos}")
         if self.gate_distance is not None and not 0 <= self.gate_distance < math.inf:
@@ -206,18 +215,54 @@ PRESETS: dict[str, Preset] = {
         eval_every=10,
         eval_episodes=30,
     ),
+    # The paper's setting (its sections 6 and appendix, table "configurations"): RGB viewpoint
+    # plus agent_pos through a ResNet-18 with GroupNorm, the (512, 1024, 2048) U-Net
+    # (r_max 2048), r_min 256, sigmoid decay tau 0.5 with no margin, batch 256, Adam lr 1e-4;
+    # pick and place 100 demonstrations, 100 bootstrapping epochs, 100 online iterations (the
+    # microwave's 75 and 35 are in TASK_PRESETS); 50 evaluation episodes every 20 iterations.
+    # The gate: the paper's rule (the cosine threshold is the mean cosine of consecutive
+    # demonstration actions: 0.993 on our pick and place, 0.968 on our microwave) plus our
+    # distance test, because on absolute MVS targets the cosine alone only fires when the
+    # gripper commands disagree (README, "The gate").
     "paper": Preset(
         demos=100,
-        down_dims=(256, 512, 1024),
+        down_dims=(512, 1024, 2048),
         step_embed_dim=256,
         offline_epochs=100,
         online_iterations=100,
         batch_size=256,
         lr=1e-4,
         r_min=256,
-        full_rank_margin=32,
-        eval_every=10,
+        gate_mode="paper",
+        gate_distance=0.3,
+        takeover_steps=32,
+        eval_every=20,
         eval_episodes=50,
+        obs="pixels_agent_pos",
+        image_encoder="resnet18",
+        crop=84,
+    ),
+    # Learning from the arm camera on a 2-core CPU: the cpu preset with the viewpoint image
+    # (96 x 96, random 84 x 84 crops) and agent_pos through a small GroupNorm CNN with a
+    # spatial-softmax pool; 40 online iterations (found on the validation seeds: hg-dagger
+    # reached 0.77 after 30 and 0.90 after 40).
+    "cpu-pixels": Preset(
+        demos=20,
+        down_dims=(32, 64, 128),
+        step_embed_dim=128,
+        offline_epochs=50,
+        online_iterations=40,
+        online_epochs=2.0,
+        batch_size=64,
+        lr=1e-3,
+        r_min=16,
+        full_rank_margin=2,
+        takeover_steps=32,
+        eval_every=10,
+        eval_episodes=30,
+        obs="pixels_agent_pos",
+        image_widths=(16, 32),
+        crop=84,
     ),
 }
 # make demo: the cpu preset's bootstrapping, then five online iterations and one evaluation.
@@ -228,6 +273,16 @@ PRESETS["demo"] = dataclasses.replace(
 PRESETS["cpu-large"] = dataclasses.replace(
     PRESETS["cpu"], down_dims=(128, 256, 512), r_min=Fraction(1, 8)
 )
+# Where a preset differs by task: the paper's microwave runs 75 demonstrations and 35
+# bootstrapping epochs.
+TASK_PRESETS: dict[tuple[str, str], Preset] = {
+    ("paper", "microwave"): dataclasses.replace(PRESETS["paper"], demos=75, offline_epochs=35),
+}
+
+
+def preset_for(preset: str, task: str) -> Preset:
+    """The preset's settings for ``task``."""
+    return TASK_PRESETS.get((preset, task), PRESETS[preset])
 
 
 @dataclasses.dataclass
@@ -236,8 +291,9 @@ class Args:
     """the algorithm (drift_policy.dagger.ALGORITHMS)"""
     task: Task = "pick_place"
     """the task (drift_envs.TASKS)"""
-    obs: Obs = "state"
-    """what the learner sees: state vectors, or the arm camera's image and agent_pos"""
+    obs: Obs | None = None
+    """what the learner sees: state vectors, or the arm camera's image and agent_pos
+    (none: the preset's)"""
     preset: str = "cpu"
     """data, network and loop sizes (the module docstring describes each)"""
     seed: int = 0
@@ -353,22 +409,24 @@ def resolve(args: Args) -> Experiment:
 
     from drift_policy.dagger import seeds
 
+    preset = preset_for(args.preset, args.task)
     given = {name: getattr(args, name) for name in OVERRIDES if getattr(args, name) is not None}
     if given.get("gate_distance") == math.inf:
         given["gate_distance"] = None  # no distance test
-    if given.get("gate_mode", PRESETS[args.preset].gate_mode) == "paper":
+    if given.get("gate_mode") == "paper" and preset.gate_mode != "paper":
         given.setdefault("gate_distance", None)  # the paper's gate has none
+    given["obs"] = observations(args)
     device = args.device
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
-    settings = dataclasses.replace(PRESETS[args.preset], **given)
+    settings = dataclasses.replace(preset, **given)
     seeds.check_disjoint(
         args.seed, settings.online_iterations, settings.eval_episodes, demo_attempts(settings)
     )
     return Experiment(
         algo=args.algo,
         task=args.task,
-        obs=args.obs,
+        obs=settings.obs,
         preset=args.preset,
         seed=args.seed,
         device=device,
@@ -384,9 +442,14 @@ def _token(value: Any) -> str:
     return cli.show(value)
 
 
+def observations(args: Args) -> Obs:
+    """``--obs``, or the preset's observations."""
+    return args.obs if args.obs is not None else preset_for(args.preset, args.task).obs
+
+
 def variant_name(args: Args) -> str:
     """The algorithm and every flag whose value differs from the preset's."""
-    preset = PRESETS[args.preset]
+    preset = preset_for(args.preset, args.task)
     parts = [args.algo]
     for name in OVERRIDES:
         value = getattr(args, name)
@@ -402,7 +465,7 @@ def variant_name(args: Args) -> str:
 def run_folder(args: Args) -> Path:
     if args.run_dir is not None:
         return Path(args.run_dir)
-    group = f"{args.task}-{args.obs}-{args.preset}"
+    group = f"{args.task}-{observations(args)}-{args.preset}"
     return Path(args.out) / group / f"{variant_name(args)}-s{args.seed}"
 
 
@@ -487,13 +550,18 @@ def obs_names(experiment: Experiment) -> dict[str, str]:
 
 
 def demos_path(args: Args, experiment: Experiment) -> Path:
-    """Where the demonstrations are cached: one dataset per task, observations, count."""
+    """Where the demonstrations are cached: one dataset per task, observations, count and
+    version of drift_envs (a new version may move the robot's start or the expert, so its
+    demonstrations are collected anew)."""
     if experiment.demos_path is not None:
         return Path(experiment.demos_path)
+    import drift_envs
+
     settings = experiment.settings
     size = f"-{settings.image_size}px" if experiment.obs != "state" else ""
     steps = f"-max{settings.max_episode_steps}" if settings.max_episode_steps else ""
-    name = f"{experiment.task}-{experiment.obs}{size}-{settings.demos}{steps}.zarr"
+    version = f"-envs{drift_envs.__version__}"
+    name = f"{experiment.task}-{experiment.obs}{size}-{settings.demos}{steps}{version}.zarr"
     return Path(args.out) / "demos" / name
 
 
@@ -538,8 +606,10 @@ def make_policy(experiment: Experiment, env: gym.Env) -> DiffusionPolicy:
         hidden_state_dims={"agent_pos": (GRIPPER_OPENING,)},
         down_dims=settings.down_dims,
         diffusion_step_embed_dim=settings.step_embed_dim,
+        image_encoder=settings.image_encoder,
         image_widths=settings.image_widths,
         image_feature_dim=settings.image_feature_dim,
+        crop_shape=None if settings.crop is None else (settings.crop, settings.crop),
     )
     return DiffusionPolicy(config)
 
@@ -659,8 +729,13 @@ def show_config(args: Args, experiment: Experiment) -> dict[str, Any]:
     from drift_policy.dagger.adapters import full_rank
 
     env = gym.make(drift_envs.TASKS[experiment.task], **env_kwargs(experiment))
+    # r_max is the U-Net's: the image encoder does not change it, so the small one stands in
+    # for torchvision's (which needs the vision extra) when counting.
+    counted = dataclasses.replace(
+        experiment, settings=dataclasses.replace(experiment.settings, image_encoder="cnn")
+    )
     with torch.device("meta"):
-        policy = make_policy(experiment, env)
+        policy = make_policy(counted, env)
     r_max = full_rank(policy.noise_net)
     gate_cos = make_gate_cos(experiment.settings, None, env)
     config = dagger_config(experiment, r_max, -1.0 if gate_cos is None else gate_cos).to_dict()

@@ -18,10 +18,17 @@ import numpy as np
 import pytest
 import torch
 
+import drift_envs
 from drift_envs.data import EpisodeDataset
 from drift_policy.dagger import read_metrics
 from tests.dagger.helpers import load_example
 from tests.envs.helpers import EXAMPLES
+
+
+def demo_cache(out: Path, name: str) -> Path:
+    """Where examples/dagger.py caches demonstrations (keyed on drift_envs' version)."""
+    return out / "demos" / f"{name}-envs{drift_envs.__version__}.zarr"
+
 
 ALGOS = ("bc", "hg-dagger", "drift-dagger", "drift-dagger-lora", "drift-dagger-lora-sched")
 FULL_RANK = 64  # the smoke U-Net (16, 32, 64): its largest layer's rank
@@ -56,7 +63,7 @@ def test_smoke_preset_runs_every_algorithm(dagger, out, tmp_path, algo, capsys):
     assert [r["iteration"] for r in online] == list(range(1, preset.online_iterations + 1))
 
     # Label accounting: demonstrations counted apart; online labels are the rollouts'.
-    demos = EpisodeDataset.open(out / "demos" / "pick_place-state-2-max48.zarr")
+    demos = EpisodeDataset.open(demo_cache(out, "pick_place-state-2-max48"))
     assert all(r["labels_offline"] == int(demos.expert_label_counts.sum()) for r in records)
     store = EpisodeDataset.open(run_dir / "online.zarr")
     assert len(store) == len(online)
@@ -123,7 +130,7 @@ def test_pixel_observations_through_the_loop(dagger, out, tmp_path, algo):
     frames = store.read(0, "observations/pixels/viewpoint")
     assert frames.shape == (store.lengths[0], 16, 16, 3) and frames.dtype == np.uint8
     assert frames.std() > 0  # real images, not blanks
-    demos = EpisodeDataset.open(out / "demos" / "pick_place-pixels_agent_pos-16px-2-max48.zarr")
+    demos = EpisodeDataset.open(demo_cache(out, "pick_place-pixels_agent_pos-16px-2-max48"))
     assert demos[0].observation("pixels/viewpoint").shape[1:] == (16, 16, 3)
     records = list(read_metrics(run_dir / "metrics.jsonl"))
     assert all(np.isfinite(r["loss"]) for r in records) and len(records) == 4
@@ -155,7 +162,7 @@ def test_finished_runs_resume_with_other_display_options_and_fresh_starts_over(
     run_dir = tmp_path / "run"
     first = dagger.main(smoke_args(dagger, out, run_dir))
     metrics = (run_dir / "metrics.jsonl").read_text()
-    demos = out / "demos" / "pick_place-state-2-max48.zarr"
+    demos = demo_cache(out, "pick_place-state-2-max48")
     demos_stamp = (demos.stat().st_ino, demos.stat().st_mtime_ns)
     capsys.readouterr()
 
@@ -292,9 +299,11 @@ def test_every_option_has_help_text_and_its_default(script):
         help_text = module.cli.build_parser(
             module.Args, "test", {n: module._preset_values(n) for n in module.OVERRIDES}
         ).format_help()
-        assert "(default: the preset's: smoke 8, cpu 16, paper 256, demo 16, cpu-large 1/8)" in (
-            " ".join(help_text.split())
+        expected = (
+            "(default: the preset's: smoke 8, cpu 16, paper 256, cpu-pixels 16, demo 16, "
+            "cpu-large 1/8)"
         )
+        assert expected in (" ".join(help_text.split()))
     if script == "collect_demos":
         video = next(a for a in actions if a.dest == "video")
         assert "a count, not a path" in video.help
@@ -360,7 +369,7 @@ def test_flags_reach_the_config_and_the_run_name(dagger):
 @pytest.mark.parametrize(
     ("preset", "r_max", "r_min"),
     [("smoke", 64, 8), ("demo", 128, 16), ("cpu", 128, 16), ("cpu-large", 512, 64),
-     ("paper", 1024, 256)],
+     ("cpu-pixels", 128, 16), ("paper", 2048, 256)],
 )  # fmt: skip
 def test_show_config_prints_the_resolved_configuration(dagger, preset, r_max, r_min, capsys):
     shown = dagger.main(dagger.parse_args([f"--preset={preset}", "--show-config", "--seed=2"]))
@@ -371,8 +380,12 @@ def test_show_config_prints_the_resolved_configuration(dagger, preset, r_max, r_
     assert printed["r_max"] == r_max and printed["dagger_config"]["r_min"] == r_min
     config = printed["dagger_config"]
     assert config["offline_epochs"] == settings["offline_epochs"] and config["seed"] == 2
-    assert config["gate"]["cos_threshold"] == settings["gate_cos"]
-    assert printed["run_dir"] == f"runs/pick_place-state-{preset}/drift-dagger-s2"
+    if settings["gate_mode"] == "paper":  # the rule needs the demonstrations: said, not run
+        assert config["gate"]["cos_threshold"].startswith("paper rule")
+    else:
+        assert config["gate"]["cos_threshold"] == settings["gate_cos"]
+    obs = settings["obs"]
+    assert printed["run_dir"] == f"runs/pick_place-{obs}-{preset}/drift-dagger-s2"
 
 
 def test_presets_are_checked_when_defined(dagger):
