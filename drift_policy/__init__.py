@@ -7,9 +7,19 @@ drift_policy.set_rank(model, 256, optimizer=opt)   # re-split; the optimizer fol
 plain = drift_policy.demodulate(model)         # ordinary layers, same outputs
 """
 
+try:
+    import torch  # noqa: F401
+except ImportError as error:  # the environments half of the distribution works without torch
+    raise ImportError(
+        "drift_policy needs PyTorch (the torch package), which is not installed: "
+        'pip install "drift-mvs[policy]"'
+    ) from error
+
+from drift_policy.adapted import Replacement, Resplit
 from drift_policy.exceptions import (
     AlreadyModulatedError,
     DriftPolicyError,
+    DriftPolicyWarning,
     ExcludePatternError,
     InvalidRankError,
     NoModulatedLayerError,
@@ -21,14 +31,12 @@ from drift_policy.exceptions import (
 from drift_policy.lora import LoRALayer, inject_lora, lora_layers, merge_lora, set_lora_rank
 from drift_policy.modulation import (
     RankModulated,
-    Resplit,
     demodulate,
     max_rank,
     modulate,
     modulated_layers,
     ranks,
     reorthonormalize,
-    set_compute_path,
     set_rank,
     trainable_count,
 )
@@ -40,6 +48,7 @@ __version__ = "0.1.0"
 __all__ = [
     "AlreadyModulatedError",
     "DriftPolicyError",
+    "DriftPolicyWarning",
     "ExcludePatternError",
     "InvalidRankError",
     "LoRALayer",
@@ -49,6 +58,7 @@ __all__ = [
     "RankModulated",
     "RankSchedule",
     "RankScheduler",
+    "Replacement",
     "Resplit",
     "ScheduleError",
     "UnsupportedLayerError",
@@ -62,7 +72,6 @@ __all__ = [
     "ranks",
     "rebind_optimizer",
     "reorthonormalize",
-    "set_compute_path",
     "set_lora_rank",
     "set_rank",
     "trainable_count",

@@ -44,3 +44,8 @@ class ScheduleError(DriftPolicyError, ValueError):
 
 class PolicyInputError(DriftPolicyError, ValueError):
     """Bad input to the reference diffusion policy: wrong shapes, missing keys, NaN values."""
+
+
+class DriftPolicyWarning(UserWarning):
+    """Something that works but is probably not what was meant (e.g. a rank change without
+    ``optimizer=`` while the model's tensors are trainable)."""

@@ -3,7 +3,7 @@
     y = W_base x + alpha * (up @ down) x + b
 
 with the weight seen as a matrix exactly as rank modulation sees it (see
-:mod:`drift_policy.modulation.spec`): ``down`` is r x n (for a Conv1d a k-tap convolution to r
+:mod:`drift_policy.adapted.spec`): ``down`` is r x n (for a Conv1d a k-tap convolution to r
 channels), ``up`` is m x r (a 1x1 convolution). ``up`` starts at zero, so injecting adapters
 leaves the network's outputs unchanged; ``down`` starts Kaiming-uniform as in the LoRA paper.
 ``alpha`` multiplies the update as in the DRIFT paper's formula (no division by r). The base
@@ -24,12 +24,11 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
+from drift_policy.adapted.functional import frozen_dense
+from drift_policy.adapted.layer import AdaptedLayer, Replacement, check_rank
+from drift_policy.adapted.select import replace_modules, select_targets
+from drift_policy.adapted.spec import LayerSpec
 from drift_policy.exceptions import InvalidRankError, NoModulatedLayerError
-from drift_policy.modulation import paths
-from drift_policy.modulation.adapted import AdaptedLayer
-from drift_policy.modulation.layer import Resplit, check_rank
-from drift_policy.modulation.modulate import replace_modules, select_targets
-from drift_policy.modulation.spec import LayerSpec
 from drift_policy.optim import rebind_optimizer
 
 
@@ -89,6 +88,10 @@ class LoRALayer(AdaptedLayer):
         matrix = torch.addmm(self.base_weight, self.up, self.down, alpha=self.alpha)
         return matrix.view(self.spec.weight_shape)
 
+    def weight_terms(self) -> tuple[Tensor, Tensor, Tensor, float]:
+        """``(base_weight, up, down, alpha)``: the effective weight without recomposing."""
+        return self.base_weight, self.up, self.down, self.alpha
+
     def merge(self) -> None:
         """Fold the adapters into the base weight and zero ``up`` (outputs unchanged)."""
         with torch.no_grad():
@@ -110,7 +113,7 @@ class LoRALayer(AdaptedLayer):
         if output_size is not None:
             raise TypeError(f"module {self.module_name!r}: LoRALayer takes no output_size")
         base = self.base_weight.view(self.spec.weight_shape)
-        y = paths.frozen_dense(self.spec, x, base, self.bias, None)
+        y = frozen_dense(self.spec, x, base, self.bias, None)
         return y + self.spec.factorised(x, self.up * self.alpha, self.down)
 
     def to_plain(self) -> nn.Module:
@@ -179,7 +182,7 @@ def set_lora_rank(
     rank: int,
     optimizer: torch.optim.Optimizer | None = None,
     generator: torch.Generator | None = None,
-) -> list[Resplit]:
+) -> list[Replacement]:
     """Merge every adapter into its base and inject a fresh one at ``min(rank, maximum)``.
 
     The output is unchanged (the fresh ``up`` is zero). With ``optimizer`` the new adapters
@@ -198,7 +201,7 @@ def set_lora_rank(
         layer.merge()
         layer._new_adapters(min(value, layer.max_rank), generator)
         changes.append(
-            Resplit(layer, name, old_rank, layer.current_rank, old, layer.trainable_tensors())
+            Replacement(layer, name, old_rank, layer.current_rank, old, layer.trainable_tensors())
         )
     if optimizer is not None:
         rebind_optimizer(optimizer, changes, moments="reset")

@@ -3,6 +3,14 @@
 The rank-modulation adapter does not depend on anything here.
 """
 
+try:
+    import diffusers  # noqa: F401
+except ImportError as error:
+    raise ImportError(
+        "drift_policy.diffusion needs diffusers (its noise schedulers), which is not installed: "
+        'pip install "drift-mvs[policy]"'
+    ) from error
+
 from drift_policy.diffusion.ema import EMA, plain_copy
 from drift_policy.diffusion.encoders import ImageEncoder, ObservationEncoder, StateEncoder
 from drift_policy.diffusion.normalizer import RangeNormalizer, normalize_image

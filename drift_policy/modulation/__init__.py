@@ -1,7 +1,7 @@
-"""DRIFT rank modulation: SVD-split layers, the model-level API, and their compute paths."""
+"""DRIFT rank modulation: SVD-split layers (:mod:`.layer`), how they are split (:mod:`.split`),
+how they compute (:mod:`.paths`), and the model-level API (:mod:`.modulate`)."""
 
-from drift_policy.modulation.cost_model import CPU_COST_MODEL, CUDA_COST_MODEL, CostModel
-from drift_policy.modulation.layer import RankModulated, Resplit
+from drift_policy.modulation.layer import RankModulated
 from drift_policy.modulation.modulate import (
     demodulate,
     max_rank,
@@ -13,15 +13,9 @@ from drift_policy.modulation.modulate import (
     set_rank,
     trainable_count,
 )
-from drift_policy.modulation.spec import LayerSpec
 
 __all__ = [
-    "CPU_COST_MODEL",
-    "CUDA_COST_MODEL",
-    "CostModel",
-    "LayerSpec",
     "RankModulated",
-    "Resplit",
     "demodulate",
     "max_rank",
     "modulate",

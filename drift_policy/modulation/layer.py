@@ -4,7 +4,7 @@ SVD into trainable top-r singular triplets and a frozen rest.
 Below its full rank the layer holds
 
 - ``u`` (m x r), ``s`` (r), ``vh`` (r x n): trainable parameters, the top-r singular triplets
-  of the weight seen as a matrix (see :mod:`drift_policy.modulation.spec` for the view);
+  of the weight seen as a matrix (see :mod:`drift_policy.adapted.spec` for the view);
 - ``w_frozen`` (m x n): a buffer, the rest of the weight, which holds the smallest singular
   values and never receives a gradient;
 - ``bias``: the layer's own bias, unchanged and trainable;
@@ -14,50 +14,32 @@ The effective weight is ``w_frozen + u diag(s) vh``. At its full rank, min(m, n)
 holds an ordinary trainable ``weight`` instead and computes exactly what the plain layer
 computes: every direction is trainable, so nothing is frozen and there is nothing to factor.
 
-Changing the rank recomposes the effective weight, takes its SVD (in float64) and splits it
-again; the output is preserved up to float rounding, no randomly initialised parameter appears,
-and the factors are re-orthonormalised. New ``Parameter`` objects replace the old ones; the
-returned :class:`Resplit` tells :func:`drift_policy.rebind_optimizer` what replaced what.
+Changing the rank splits again (:mod:`drift_policy.modulation.split`): the frozen part is the
+exact residual, so the output is preserved up to float rounding, no randomly initialised
+parameter appears, and the factors are re-orthonormalised. New ``Parameter`` objects replace
+the old ones; the returned :class:`~drift_policy.adapted.Replacement` tells
+:func:`drift_policy.rebind_optimizer` what replaced what.
+
+Every forward pass computes from the tensors as they are (no cached weight), so any way of
+updating them (any optimizer, ``p.data`` writes, ``load_state_dict``,
+``vector_to_parameters``) is seen by the next call, in any grad mode.
 """
 
 from __future__ import annotations
 
-import dataclasses
-
 import torch
 from torch import Tensor, nn
 
-from drift_policy.exceptions import DriftPolicyError, InvalidRankError
-from drift_policy.modulation import paths
-from drift_policy.modulation.adapted import AdaptedLayer
-from drift_policy.modulation.cost_model import CostModel, default_cost_model
-from drift_policy.modulation.spec import LayerSpec
+from drift_policy.adapted.functional import frozen_dense
+from drift_policy.adapted.layer import AdaptedLayer, Replacement, Resplit, check_rank
+from drift_policy.adapted.spec import LayerSpec
+from drift_policy.exceptions import DriftPolicyError
+from drift_policy.modulation import paths, split
 
+#: ``path`` values: "auto" (the rule of :func:`paths.choose`) or a forced training path.
 PATH_CHOICES = ("auto", *paths.PATHS)
 
-
-@dataclasses.dataclass
-class Resplit:
-    """What one layer's rank change replaced: ``old`` and ``new`` map parameter names
-    (``"weight"`` or ``"u"``, ``"s"``, ``"vh"``) to the trainable tensors before and after. The
-    old tensors keep their values, so optimizer state can be carried over."""
-
-    layer: nn.Module
-    name: str
-    old_rank: int
-    new_rank: int
-    old: dict[str, nn.Parameter]
-    new: dict[str, nn.Parameter]
-
-
-def check_rank(rank: object, where: str) -> int:
-    """``rank`` as an int >= 1, or InvalidRankError naming ``where`` and the value."""
-    if isinstance(rank, bool) or not hasattr(rank, "__index__"):
-        raise InvalidRankError(f"{where}: rank must be an integer, got {rank!r}")
-    value = int(rank.__index__())  # type: ignore[attr-defined]
-    if value < 1:
-        raise InvalidRankError(f"{where}: rank must be >= 1, got {value}")
-    return value
+__all__ = ["PATH_CHOICES", "RankModulated", "Replacement", "Resplit", "check_rank"]
 
 
 class RankModulated(AdaptedLayer):
@@ -78,11 +60,11 @@ class RankModulated(AdaptedLayer):
             )
         self.spec = spec
         self.module_name = name
-        #: "auto" (the cost model decides) or one of paths.PATHS, for tests and benchmarks.
+        #: "auto" (the multiply-add rule) or one of paths.PATHS, for tests and benchmarks.
         self.path = "auto"
-        self.cost_model: CostModel | None = None
-        self._choices: dict[tuple, str] = {}
-        self._weight_cache: tuple[tuple, Tensor] | None = None
+        # Path choices by (input shape, input needs grad, rank, factor grads): a pure function
+        # of its key (a rule, no timing), kept only to skip recomputing it.
+        self._choices: dict[tuple, str | bool] = {}
         self._install_dense(weight, bias)
         self.register_buffer("rank", torch.tensor(spec.max_rank, dtype=torch.int64))
 
@@ -115,39 +97,17 @@ class RankModulated(AdaptedLayer):
     # -- the weight -----------------------------------------------------------------------
 
     def effective_weight(self) -> Tensor:
-        """The weight the layer computes with, shaped like the plain layer's weight."""
+        """The weight the layer computes with, shaped like the plain layer's weight
+        (differentiable in the factors)."""
         if self.is_dense:
             return self.weight
-        return paths.recompose(self.w_frozen, self.u, self.s, self.vh).view(self.spec.weight_shape)
+        return torch.addmm(self.w_frozen, self.u * self.s, self.vh).view(self.spec.weight_shape)
 
-    def _effective_matrix64(self) -> Tensor:
-        with torch.no_grad():
-            if self.is_dense:
-                return self.weight.detach().reshape(self.matrix_shape).to(torch.float64)
-            f64 = torch.float64
-            return torch.addmm(
-                self.w_frozen.to(f64), self.u.to(f64) * self.s.to(f64), self.vh.to(f64)
-            )
-
-    def _cached_weight(self) -> Tensor:
-        """The effective weight without autograd, recomputed only when a factor changed."""
-        tensors = (self.w_frozen, self.u, self.s, self.vh)
-        # Versions count in-place updates (optimizer steps, load_state_dict); moves between
-        # devices or dtypes go through _apply, which clears the cache.
-        key = tuple((id(t), t._version) for t in tensors)
-        if self._weight_cache is None or self._weight_cache[0] != key:
-            with torch.no_grad():
-                weight = paths.recompose(*tensors).view(self.spec.weight_shape)
-            self._weight_cache = (key, weight)
-        return self._weight_cache[1]
-
-    def _invalidate(self) -> None:
-        self._weight_cache = None
-        self._choices.clear()
-
-    def _apply(self, fn, recurse=True):  # type: ignore[no-untyped-def]
-        self._invalidate()
-        return super()._apply(fn, recurse)
+    def weight_terms(self) -> tuple[Tensor, Tensor, Tensor, float] | None:
+        """``(w_frozen, u * s, vh, 1.0)``, or None at full rank."""
+        if self.is_dense:
+            return None
+        return self.w_frozen, self.u * self.s, self.vh, 1.0
 
     # -- installing tensors ---------------------------------------------------------------
 
@@ -162,7 +122,6 @@ class RankModulated(AdaptedLayer):
         self._clear_tensors()
         self.register_parameter("weight", weight)
         self.register_parameter("bias", bias)
-        self._invalidate()
 
     def _install_factors(
         self,
@@ -174,18 +133,38 @@ class RankModulated(AdaptedLayer):
     ) -> None:
         # Canonical order (factors, then bias) keeps model.parameters() in the order that
         # rebind_optimizer produces, so optimizer state dicts line up after a restore. The
-        # callers pass contiguous tensors (the decompositions return transposed views): a
-        # checkpoint loads into contiguous tensors, and the same memory layout gives the same
-        # floating-point results, so a resumed run trains bit for bit like an uninterrupted one.
+        # callers pass contiguous tensors: a checkpoint loads into contiguous tensors, and the
+        # same memory layout gives the same floating-point results, so a resumed run trains bit
+        # for bit like an uninterrupted one.
         self._clear_tensors()
         for key, value in (("u", u), ("s", s), ("vh", vh), ("bias", bias)):
             self.register_parameter(key, value)
         self.register_buffer("w_frozen", w_frozen)
-        self._invalidate()
+
+    def _install_split(
+        self,
+        parts: tuple[Tensor, Tensor, Tensor, Tensor],
+        bias: nn.Parameter | None,
+        dtype: torch.dtype,
+        requires_grad: bool,
+    ) -> None:
+        u, s, vh, frozen = (t.to(dtype).contiguous() for t in parts)
+        self._install_factors(
+            nn.Parameter(u, requires_grad),
+            nn.Parameter(s, requires_grad),
+            nn.Parameter(vh, requires_grad),
+            frozen,
+            bias,
+        )
 
     # -- changing the rank ----------------------------------------------------------------
 
-    def set_rank(self, rank: int, force: bool = False) -> Resplit | None:
+    def _check_finite(self, where: str) -> None:
+        tensors = [*self.trainable_tensors().values(), *self._buffers.values()]
+        if not all(bool(torch.isfinite(t).all()) for t in tensors if t.is_floating_point()):
+            raise DriftPolicyError(f"{where}: the weight holds NaN or infinite values")
+
+    def set_rank(self, rank: int, force: bool = False) -> Replacement | None:
         """Re-split the current effective weight at ``min(rank, max_rank)``.
 
         Returns what was replaced, or None if nothing changed (the clipped rank is the current
@@ -197,63 +176,65 @@ class RankModulated(AdaptedLayer):
         old_rank = self.current_rank
         if target == old_rank and (not force or self.is_dense):
             return None
-        matrix = self._effective_matrix64()
-        if not torch.isfinite(matrix).all():
-            raise DriftPolicyError(f"{where}: the weight holds NaN or infinite values")
+        self._check_finite(where)
         old = self.trainable_tensors()
         requires_grad = all(p.requires_grad for p in old.values())
         dtype = next(iter(old.values())).dtype
-        bias = self._clear_tensors()
-        if target == self.max_rank:
-            weight = matrix.to(dtype).view(self.spec.weight_shape)
-            self._install_dense(nn.Parameter(weight, requires_grad), bias)
-        else:
-            u64, s64, vh64 = _top_singular_triplets(matrix, target)
-            frozen = torch.addmm(matrix, u64 * s64, vh64, alpha=-1.0)
-            self._install_factors(
-                nn.Parameter(u64.to(dtype).contiguous(), requires_grad),
-                nn.Parameter(s64.to(dtype).contiguous(), requires_grad),
-                nn.Parameter(vh64.to(dtype).contiguous(), requires_grad),
-                frozen.to(dtype).contiguous(),
-                bias,
-            )
+        m, n = self.matrix_shape
+        # Outside any inference_mode the caller is in: the new tensors must be usable by
+        # autograd later.
+        with torch.no_grad(), torch.inference_mode(False):
+            if self.is_dense:
+                parts = split.split_dense(self.weight.detach().reshape(m, n), target)
+            else:
+                u, s, vh = (t.detach() for t in (self.u, self.s, self.vh))
+                frozen = self.w_frozen
+                if target == self.max_rank:
+                    weight = torch.addmm(frozen, u * s, vh).view(self.spec.weight_shape)
+                    bias = self._clear_tensors()
+                    self._install_dense(nn.Parameter(weight.contiguous(), requires_grad), bias)
+                    self.rank.fill_(target)
+                    return Replacement(
+                        self, self.module_name, old_rank, target, old, self.trainable_tensors()
+                    )
+                parts = split.resplit(u, s, vh, frozen, target)
+            bias = self._clear_tensors()
+            self._install_split(parts, bias, dtype, requires_grad)
         self.rank.fill_(target)
-        return Resplit(self, self.module_name, old_rank, target, old, self.trainable_tensors())
+        return Replacement(self, self.module_name, old_rank, target, old, self.trainable_tensors())
 
-    def reorthonormalize(self) -> Resplit | None:
-        """Make ``u`` and ``vh`` orthonormal again without changing ``u diag(s) vh`` (QR of both
-        factors, then an SVD of the small r x r core): the appendix's per-step QR variant.
+    def reorthonormalize(self) -> Replacement | None:
+        """Make ``u`` and ``vh`` orthonormal again without changing ``u diag(s) vh`` (the small
+        SVD of the trainable part, as at a rank change): the appendix's per-step QR variant.
         ``w_frozen`` is untouched. Returns the replacement, or None at full rank."""
         if self.is_dense:
             return None
         old = self.trainable_tensors()
-        f64 = torch.float64
-        with torch.no_grad():
-            qu, ru = torch.linalg.qr(self.u.to(f64))
-            qv, rv = torch.linalg.qr(self.vh.to(f64).t())
-            core = (ru * self.s.to(f64)) @ rv.t()
-            u64, s64, vh64 = _top_singular_triplets(core, core.shape[0])
-            u64, vh64 = qu @ u64, vh64 @ qv.t()
         requires_grad = all(p.requires_grad for p in old.values())
-        dtype = self.u.dtype
-        frozen = self.w_frozen
-        bias = self._clear_tensors()
-        self._install_factors(
-            nn.Parameter(u64.to(dtype).contiguous(), requires_grad),
-            nn.Parameter(s64.to(dtype).contiguous(), requires_grad),
-            nn.Parameter(vh64.to(dtype).contiguous(), requires_grad),
-            frozen,
-            bias,
-        )
-        rank = self.current_rank
-        return Resplit(self, self.module_name, rank, rank, old, self.trainable_tensors())
+        rank, dtype = self.current_rank, self.u.dtype
+        with torch.no_grad(), torch.inference_mode(False):
+            found = split.reorthonormalized(self.u, self.s, self.vh)
+            if found is None:
+                raise DriftPolicyError(
+                    f"module {self.module_name!r}: the factors lost their rank; "
+                    "re-split with set_rank(..., force=True)"
+                )
+            u, s, vh = found
+            frozen = self.w_frozen
+            bias = self._clear_tensors()
+            self._install_split((u, s, vh, frozen), bias, dtype, requires_grad)
+        return Replacement(self, self.module_name, rank, rank, old, self.trainable_tensors())
 
     # -- checkpoints ----------------------------------------------------------------------
 
     def _load_from_state_dict(  # type: ignore[no-untyped-def]
         self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, errors
     ):
-        """Reshape to the checkpoint's rank before the ordinary loading copies values in."""
+        """Reshape to the checkpoint's rank before the ordinary loading copies values in; a
+        plain layer's checkpoint (``weight``, no ``rank``) is split at the current rank.
+
+        ``state_dict`` is the loader's own filtered copy for this module, so entries can be
+        rewritten here."""
         key = prefix + "rank"
         if key in state_dict:
             rank = int(state_dict[key])
@@ -264,9 +245,40 @@ class RankModulated(AdaptedLayer):
                 )
                 return
             self._reshape_for(rank, state_dict, prefix)
+        elif (
+            prefix + "weight" in state_dict
+            and prefix + "u" not in state_dict
+            and not self._plain_into_split(state_dict, prefix, errors)
+        ):
+            return
         super()._load_from_state_dict(
             state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, errors
         )
+
+    def _plain_into_split(self, state_dict: dict, prefix: str, errors: list[str]) -> bool:
+        """Rewrite a plain layer's ``weight`` entry into this layer's current form."""
+        weight = state_dict[prefix + "weight"]
+        if tuple(weight.shape) != self.spec.weight_shape:
+            errors.append(
+                f"size mismatch for {prefix}weight: copying a param with shape "
+                f"{tuple(weight.shape)}, the shape in module {self.module_name!r} is "
+                f"{self.spec.weight_shape}"
+            )
+            return False
+        state_dict[prefix + "rank"] = self.rank.detach().clone()
+        if self.is_dense:
+            return True
+        ref = self.u
+        with torch.no_grad(), torch.inference_mode(False):
+            matrix = weight.detach().to(device=ref.device).reshape(self.matrix_shape)
+            if not bool(torch.isfinite(matrix).all()):
+                errors.append(f"{prefix}weight: NaN or infinite values")
+                return False
+            parts = split.split_dense(matrix.to(split.working_dtype(ref.dtype)), self.current_rank)
+        for name, value in zip(("u", "s", "vh", "w_frozen"), parts, strict=True):
+            state_dict[prefix + name] = value.to(ref.dtype)
+        del state_dict[prefix + "weight"]
+        return True
 
     def _reshape_for(self, rank: int, state_dict: dict, prefix: str) -> None:
         m, n = self.matrix_shape
@@ -295,9 +307,7 @@ class RankModulated(AdaptedLayer):
 
     # -- computing ------------------------------------------------------------------------
 
-    def _output_padding(self, x: Tensor, output_size: list[int] | None) -> int | None:
-        if output_size is None:
-            return None
+    def _output_padding(self, x: Tensor, output_size: list[int]) -> int:
         if self.spec.kind != "conv_transpose1d":
             raise TypeError(
                 f"module {self.module_name!r}: output_size is only accepted by ConvTranspose1d"
@@ -317,34 +327,40 @@ class RankModulated(AdaptedLayer):
         return int(pad)
 
     def choose_path(self, x: Tensor) -> str:
-        """The training path for input ``x``: ``self.path`` or the cost model's choice."""
+        """The training path for input ``x``: ``self.path``, or the multiply-add rule."""
         if self.path != "auto":
             return self.path
-        needs_dx = x.requires_grad
-        key = (tuple(x.shape), needs_dx, x.device.type)
+        rank = self._parameters["u"].shape[1]  # type: ignore[union-attr]
+        key = (x.shape, x.requires_grad, rank, True)
         choice = self._choices.get(key)
         if choice is None:
-            model = self.cost_model or default_cost_model(x.device.type)
-            choice = model.choose(self.spec, self.current_rank, tuple(x.shape), needs_dx)
+            choice = paths.choose(self.spec, rank, tuple(x.shape), x.requires_grad)
             self._choices[key] = choice
-        return choice
+        return choice  # type: ignore[return-value]
+
+    def _factorised(self, x: Tensor, rank: int) -> bool:
+        key = (x.shape, False, rank, False)
+        choice = self._choices.get(key)
+        if choice is None:
+            choice = paths.factorised_is_cheaper(self.spec, rank, tuple(x.shape))
+            self._choices[key] = choice
+        return bool(choice)
 
     def forward(self, x: Tensor, output_size: list[int] | None = None) -> Tensor:
-        output_padding = self._output_padding(x, output_size)
-        spec = self.spec
-        if self.is_dense:
-            if self.weight.requires_grad and torch.is_grad_enabled():
-                return spec.dense(x, self.weight, self.bias, output_padding)
-            return paths.frozen_dense(spec, x, self.weight, self.bias, output_padding)
-        factors_need_grad = torch.is_grad_enabled() and (
-            self.u.requires_grad or self.s.requires_grad or self.vh.requires_grad
-        )
-        if not factors_need_grad:
-            weight = self._cached_weight()
-            return paths.frozen_dense(spec, x, weight, self.bias, output_padding)
-        compute = paths.COMPUTE[self.choose_path(x)]
-        factors = paths.Factors(self.w_frozen, self.u, self.s, self.vh)
-        return compute(spec, x, factors, self.bias, output_padding)
+        output_padding = None if output_size is None else self._output_padding(x, output_size)
+        params = self._parameters
+        bias = params["bias"]
+        weight = params.get("weight")
+        if weight is not None:
+            if weight.requires_grad and torch.is_grad_enabled():
+                return self.spec.dense(x, weight, bias, output_padding)
+            return frozen_dense(self.spec, x, weight, bias, output_padding)
+        u, s, vh = params["u"], params["s"], params["vh"]
+        w = paths.SplitWeight(self._buffers["w_frozen"], u, s, vh)  # type: ignore[arg-type]
+        if torch.is_grad_enabled() and (u.requires_grad or s.requires_grad or vh.requires_grad):  # type: ignore[union-attr]
+            return paths.train(self.choose_path(x), self.spec, x, w, bias, output_padding)
+        factorised = self._factorised(x, u.shape[1])  # type: ignore[union-attr]
+        return paths.frozen(self.spec, x, w, bias, output_padding, factorised)
 
     # -- back to a plain layer ------------------------------------------------------------
 
@@ -364,39 +380,3 @@ class RankModulated(AdaptedLayer):
     def extra_repr(self) -> str:
         m, n = self.matrix_shape
         return f"{self.spec.describe()}, matrix={m}x{n}, rank={self.current_rank}/{self.max_rank}"
-
-
-#: Below this ratio s_r / s_1 the Gram-matrix route loses accuracy; a full SVD is used instead.
-_GRAM_MIN_RATIO = 1e-4
-
-
-def _top_singular_triplets(matrix: Tensor, rank: int) -> tuple[Tensor, Tensor, Tensor]:
-    """Top-``rank`` singular triplets of a float64 matrix, with a canonical sign (the largest
-    entry of each left vector positive) so that re-splitting is deterministic.
-
-    Only the top triplets are needed, so they come from the eigendecomposition of the smaller
-    Gram matrix (``W W^T`` or ``W^T W``), which is several times faster than a full SVD (3.3 s
-    against about 0.4 s for a 1024 x 5120 matrix on one CPU thread). In float64 this is
-    accurate to about 1e-8 relative while s_r / s_1 >= 1e-4; for worse-conditioned splits a
-    full SVD is taken. (The frozen part is computed as the exact residual either way.)
-    """
-    m, n = matrix.shape
-    u = s = vh = None
-    if min(m, n) > 1:
-        wide = m <= n
-        gram = matrix @ matrix.t() if wide else matrix.t() @ matrix
-        evals, evecs = torch.linalg.eigh(gram)
-        top = evals.flip(0)[:rank].clamp_min(0.0).sqrt()
-        vecs = evecs.flip(1)[:, :rank]
-        if top[-1] >= _GRAM_MIN_RATIO * top[0] and top[0] > 0:
-            if wide:
-                u, s, vh = vecs, top, (vecs.t() @ matrix) / top.unsqueeze(1)
-            else:
-                u, s, vh = (matrix @ vecs) / top, top, vecs.t()
-    if u is None or s is None or vh is None:
-        u, s, vh = torch.linalg.svd(matrix, full_matrices=False)
-        u, s, vh = u[:, :rank], s[:rank], vh[:rank]
-    pivot = u.abs().argmax(dim=0)
-    signs = torch.sign(u[pivot, torch.arange(rank, device=u.device)])
-    signs[signs == 0] = 1.0
-    return u * signs, s.clone(), vh * signs.unsqueeze(1)

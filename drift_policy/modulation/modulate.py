@@ -9,111 +9,21 @@ take them out again.
 
 from __future__ import annotations
 
-import fnmatch
-from collections.abc import Callable, Iterable, Sequence
+import warnings
+from collections.abc import Callable, Sequence
 
 import torch
 from torch import nn
 
+from drift_policy.adapted.layer import Replacement, check_rank
+from drift_policy.adapted.select import replace_modules, select_targets
 from drift_policy.exceptions import (
-    AlreadyModulatedError,
-    ExcludePatternError,
+    DriftPolicyWarning,
     InvalidRankError,
     NoModulatedLayerError,
-    UnsupportedLayerError,
 )
-from drift_policy.modulation.adapted import AdaptedLayer
-from drift_policy.modulation.layer import PATH_CHOICES, RankModulated, Resplit, check_rank
-from drift_policy.modulation.spec import SUPPORTED_TYPES
+from drift_policy.modulation.layer import PATH_CHOICES, RankModulated
 from drift_policy.optim import MomentPolicy, check_optimizer, rebind_optimizer
-
-
-def _validate_layer_types(layers: object, caller: str) -> tuple[type[nn.Module], ...]:
-    if isinstance(layers, type):
-        layers = (layers,)
-    if not isinstance(layers, Sequence) or not layers:
-        raise UnsupportedLayerError(f"{caller}: layers must be a tuple of types, got {layers!r}")
-    for kind in layers:
-        if not isinstance(kind, type) or kind not in SUPPORTED_TYPES:
-            supported = ", ".join(f"nn.{t.__name__}" for t in SUPPORTED_TYPES)
-            raise UnsupportedLayerError(
-                f"{caller}: layers entry {kind!r} is not supported; choose among {supported}"
-            )
-    return tuple(layers)
-
-
-def _validate_exclude(exclude: object, names: Iterable[str], caller: str) -> tuple[str, ...]:
-    if isinstance(exclude, str):
-        exclude = (exclude,)
-    if not isinstance(exclude, Iterable):
-        raise ExcludePatternError(f"{caller}: exclude must be a sequence of names, got {exclude!r}")
-    patterns = tuple(exclude)
-    all_names = [n for n in names if n]
-    for pattern in patterns:
-        if not isinstance(pattern, str) or not pattern:
-            raise ExcludePatternError(f"{caller}: exclude entry {pattern!r} is not a module name")
-        if not any(_matches(pattern, n) for n in all_names):
-            raise ExcludePatternError(
-                f"{caller}: exclude entry {pattern!r} matches no module of the model"
-            )
-    return patterns
-
-
-def _matches(pattern: str, name: str) -> bool:
-    return name == pattern or fnmatch.fnmatchcase(name, pattern)
-
-
-def _is_excluded(name: str, patterns: tuple[str, ...]) -> bool:
-    """A module is excluded if its name or the name of any enclosing module matches."""
-    parts = name.split(".")
-    prefixes = [".".join(parts[: i + 1]) for i in range(len(parts))]
-    return any(_matches(p, prefix) for p in patterns for prefix in prefixes)
-
-
-def _adapted_layers(model: nn.Module) -> list[str]:
-    """Names of layers already adapted by this package (rank modulation or LoRA)."""
-    return [n for n, m in model.named_modules() if isinstance(m, AdaptedLayer)]
-
-
-def replace_modules(model: nn.Module, replacements: dict[int, nn.Module]) -> nn.Module:
-    """Swap modules (keyed by ``id`` of the old module) wherever they occur in ``model``,
-    including shared occurrences; returns the new root if the root itself is replaced."""
-    for parent in model.modules():
-        for key, child in list(parent._modules.items()):
-            if child is not None and id(child) in replacements:
-                parent._modules[key] = replacements[id(child)]
-    return replacements.get(id(model), model)
-
-
-def select_targets(
-    model: nn.Module,
-    layers: Sequence[type[nn.Module]],
-    exclude: Sequence[str],
-    caller: str,
-) -> dict[int, tuple[str, nn.Module]]:
-    """The layers ``modulate``/``inject_lora`` would adapt, keyed by ``id``; validates the
-    arguments and refuses models that already hold adapted layers."""
-    kinds = _validate_layer_types(layers, caller)
-    named = list(model.named_modules(remove_duplicate=False))
-    patterns = _validate_exclude(exclude, (n for n, _ in named), caller)
-    already = _adapted_layers(model)
-    if already:
-        raise AlreadyModulatedError(
-            f"{caller}: the model already holds adapted layers ({already[0]!r}"
-            f"{' and more' if len(already) > 1 else ''}); demodulate or merge them first"
-        )
-    excluded_ids = {id(m) for n, m in named if _is_excluded(n, patterns)}
-    targets: dict[int, tuple[str, nn.Module]] = {}
-    for name, module in named:
-        if isinstance(module, kinds) and id(module) not in excluded_ids:
-            targets.setdefault(id(module), (name or "<root>", module))
-    if not targets:
-        kinds_text = ", ".join(k.__name__ for k in kinds)
-        raise NoModulatedLayerError(
-            f"{caller}: {type(model).__name__} has no {kinds_text} layer to adapt"
-            + (f" outside exclude={list(patterns)}" if patterns else "")
-        )
-    return targets
 
 
 def modulate(
@@ -130,8 +40,11 @@ def modulate(
     stay shared). ``exclude`` holds module names or ``fnmatch`` patterns (``"final_conv.*"``);
     a module whose name or any enclosing module's name matches stays plain, and a pattern that
     matches no module is an error. ``rank=None`` keeps every layer at full rank, where the
-    layer keeps its own weight Parameter and computes exactly what it computed before.
-    Returns ``model`` (or the new layer if ``model`` itself is a matching layer).
+    layer keeps its own weight Parameter and computes exactly what it computed before. With
+    ``rank`` every layer is split at once; pass ``optimizer`` if one already holds the model's
+    parameters (modulating first and building the optimizer afterwards is the usual order, so
+    this call does not warn without one). Returns ``model`` (or the new layer if ``model``
+    itself is a matching layer).
     """
     targets = select_targets(model, layers, exclude, "modulate")
     wrapped = {key: RankModulated.from_layer(m, n) for key, (n, m) in targets.items()}
@@ -142,7 +55,10 @@ def modulate(
             raise InvalidRankError(f"modulate: rank {value} is above the largest layer rank {top}")
     result = replace_modules(model, dict(wrapped))
     if rank is not None:
-        set_rank(result, rank, optimizer=optimizer, moments=moments)
+        found = _require_layers(result, "modulate")
+        _resplit(
+            found, lambda layer: layer.set_rank(value), optimizer, moments, "modulate", warn=False
+        )
     return result
 
 
@@ -162,12 +78,15 @@ def _require_layers(model: nn.Module, caller: str) -> list[tuple[str, RankModula
 
 def _resplit(
     found: list[tuple[str, RankModulated]],
-    operation: Callable[[RankModulated], Resplit | None],
+    operation: Callable[[RankModulated], Replacement | None],
     optimizer: torch.optim.Optimizer | None,
     moments: MomentPolicy,
-) -> list[Resplit]:
+    caller: str,
+    warn: bool = True,
+) -> list[Replacement]:
     """Apply ``operation`` to every layer, then rebind ``optimizer`` (checked beforehand, so
-    that a bad optimizer changes nothing)."""
+    that a bad optimizer changes nothing). Without an optimizer, replacing trainable tensors
+    warns once per model (see :func:`set_rank`)."""
     if optimizer is not None:
         tensors = [t for _, layer in found for t in layer.trainable_tensors().values()]
         check_optimizer(optimizer, moments, tensors)
@@ -179,6 +98,20 @@ def _resplit(
             changes.append(change)
     if optimizer is not None:
         rebind_optimizer(optimizer, changes, moments)
+    elif warn and any(p.requires_grad for c in changes for p in c.old.values()):
+        layers = [layer for _, layer in found]
+        if not any(getattr(layer, "_warned_no_optimizer", False) for layer in layers):
+            for layer in layers:
+                layer._warned_no_optimizer = True
+            warnings.warn(
+                f"{caller} replaced the trainable tensors of {len(changes)} layer(s) without "
+                "optimizer=: an optimizer built before keeps updating the old tensors, which "
+                "are no longer in the model, and never sees the new ones. Pass optimizer=opt "
+                "(or call drift_policy.rebind_optimizer(opt, changes) with the returned "
+                "changes). Warned once per model.",
+                DriftPolicyWarning,
+                stacklevel=3,
+            )
     return changes
 
 
@@ -198,32 +131,36 @@ def set_rank(
     optimizer: torch.optim.Optimizer | None = None,
     moments: MomentPolicy = "project",
     force: bool = False,
-) -> list[Resplit]:
+) -> list[Replacement]:
     """Set every rank-modulated layer to ``min(rank, its maximum)``, up or down.
 
     Each layer whose rank changes is re-split from its current effective weight (``force``
     re-splits factored layers at an unchanged rank too). With ``optimizer`` the optimizer is
-    rebound afterwards (:func:`drift_policy.rebind_optimizer`, with ``moments``). Returns the
-    re-split layers.
+    rebound afterwards (:func:`drift_policy.rebind_optimizer`, with ``moments``). Without it,
+    replacing trainable tensors emits a :class:`~drift_policy.DriftPolicyWarning` once per
+    model: an optimizer built earlier would keep the old tensors and never train the new ones.
+    Returns the re-split layers' :class:`~drift_policy.Replacement` records.
     """
     found = _require_layers(model, "set_rank")
     value = check_rank(rank, "set_rank")
     top = max(layer.max_rank for _, layer in found)
     if value > top:
         raise InvalidRankError(f"set_rank: rank {value} is above the largest layer rank {top}")
-    return _resplit(found, lambda layer: layer.set_rank(value, force=force), optimizer, moments)
+    return _resplit(
+        found, lambda layer: layer.set_rank(value, force=force), optimizer, moments, "set_rank"
+    )
 
 
 def reorthonormalize(
     model: nn.Module,
     optimizer: torch.optim.Optimizer | None = None,
     moments: MomentPolicy = "project",
-) -> list[Resplit]:
+) -> list[Replacement]:
     """Re-orthonormalise every factored layer's ``u`` and ``vh`` by QR, keeping the weights
     (the paper's appendix variant, meant to run after each optimizer step; it is slower and
     the paper saw no gain). The optimizer is rebound like after a rank change."""
     found = _require_layers(model, "reorthonormalize")
-    return _resplit(found, RankModulated.reorthonormalize, optimizer, moments)
+    return _resplit(found, RankModulated.reorthonormalize, optimizer, moments, "reorthonormalize")
 
 
 def trainable_count(model: nn.Module) -> int:
@@ -242,8 +179,8 @@ def demodulate(model: nn.Module) -> nn.Module:
 
 
 def set_compute_path(model: nn.Module, path: str) -> None:
-    """Force every rank-modulated layer to one training path (``"auto"`` restores the cost
-    model's choice); meant for tests and benchmarks."""
+    """Force every rank-modulated layer to one training path (``"auto"`` restores the rule's
+    choice); for tests and benchmarks, not part of the top-level API."""
     if path not in PATH_CHOICES:
         raise ValueError(f"set_compute_path: path must be one of {PATH_CHOICES}, got {path!r}")
     for _, layer in _require_layers(model, "set_compute_path"):

@@ -1,28 +1,39 @@
-"""The ways one rank-modulated layer can compute ``y = (W_frozen + U diag(s) Vh) x + b``.
+"""How a factored layer computes ``y = (W_frozen + U diag(s) Vh) x + b``, and which way it uses.
 
 All paths compute the same function and the same gradients for x, U, s, Vh and b (the tests
-compare each against :func:`reference`); they differ in cost:
+compare them); they differ in cost. ``m x n`` is the weight matrix, ``r`` the rank, ``p`` the
+number of positions the matrix is applied to (batch times output length for a Conv1d).
+
+Training (the factors need gradients):
 
 ``reference``
-    Recompose the weight, then one ordinary layer call. Autograd computes the dense weight
-    gradient and projects it onto the factors. Simple; the yardstick for the others.
-``split``
-    Keep ``W_frozen`` dense and run the trainable part factorised (``Vh`` then ``U diag(s)``).
-    The frozen part then costs a forward and an input gradient only, no weight gradient.
-``split_gemm``
-    The same split with the trainable part as matrix products on the unfolded input
-    (Conv1d only), which a CPU runs faster than small convolutions on short sequences.
-``merged``
-    Recompose the weight for one dense forward and one dense input gradient, but compute the
-    factor gradients from the factorised intermediates instead of from a dense weight gradient.
-``dense``
-    A layer at its full rank holds an ordinary weight: exactly the plain layer's computation.
+    Recompose ``W`` (``m n r`` multiply-adds), then one ordinary layer call; the backward pass
+    asks the library for the dense weight gradient and projects it onto the factors
+    (``2 m n r``). The same kernel calls as a plain layer plus three small products: the cheapest
+    where everything is small. Works for every layer kind (the only path for ConvTranspose1d,
+    Linear and grouped convolutions).
+``recompose`` (Conv1d)
+    The same forward; backward computes only the input gradient with the library and the factor
+    gradients from matrix products on the unfolded input (``2 r (m + n) p``) instead of a dense
+    weight gradient (``m n p``, which oneDNN runs slowly on short sequences).
+``split`` (Conv1d)
+    No recomposition: the frozen part runs as a convolution that needs no weight gradient, the
+    trainable part as matrix products on the unfolded input (``3 r (m + n) p`` in all, plus a
+    second input-gradient call): the cheapest for wide layers at low rank on short sequences.
 
-On a CPU, PyTorch's oneDNN convolution computes the full weight gradient whenever the *bias*
-gradient is requested, even if the weight needs none (measured here: a frozen-weight Conv1d
-with a trainable bias costs 0.96-1.24x the fully trainable one; with the bias added outside
-the convolution, 0.40-0.68x). So whenever a convolution weight needs no gradient, the bias is
-added outside the convolution (:func:`bias_outside`).
+:func:`choose` picks the path with the fewest multiply-adds (ties go to the path listed first),
+a rule with no fitted constants; ``benchmarks/rank_step.py --check-paths`` times every path of
+every distinct layer shape against it.
+
+No factor gradient (``torch.no_grad``, inference, frozen factors): recompose and run one
+ordinary call (``m n r``) or run the frozen part plus the factorised trainable part
+(``r (m + n) p``), whichever needs fewer multiply-adds; the input gradient, if needed, comes
+from autograd. Nothing is cached between calls: every call reads the current tensors, however
+they were updated.
+
+Under ``torch.autocast`` the custom functions compute in the autocast dtype, as the plain layer
+would, and return the factor gradients in the factors' dtype; recomposition is done in the
+factors' dtype first, then cast once.
 """
 
 from __future__ import annotations
@@ -30,15 +41,20 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
-from drift_policy.modulation.spec import LayerSpec
+from drift_policy.adapted.functional import add_bias, frozen_dense
+from drift_policy.adapted.spec import LayerSpec
 
-PATHS = ("reference", "split", "split_gemm", "merged")
+#: Training paths, in the order ties are broken.
+PATHS = ("reference", "recompose", "split")
+
+_conv_backward = torch.ops.aten.convolution_backward
 
 
-class Factors(NamedTuple):
-    """A factored layer's weight: ``w_frozen + u diag(s) vh``."""
+class SplitWeight(NamedTuple):
+    """A factored layer's weight: ``w_frozen + u diag(s) vh`` (w_frozen as an m x n matrix)."""
 
     w_frozen: Tensor
     u: Tensor
@@ -46,177 +62,293 @@ class Factors(NamedTuple):
     vh: Tensor
 
 
-def bias_outside(spec: LayerSpec, x: Tensor, bias: Tensor | None) -> bool:
-    """Whether to add a trainable bias outside a frozen-weight convolution (see module doc)."""
-    return (
-        bias is not None
-        and bias.requires_grad
-        and torch.is_grad_enabled()
-        and spec.kind != "linear"
-        and x.device.type == "cpu"
-    )
+def fast_conv(spec: LayerSpec) -> bool:
+    """Whether the Conv1d-specific paths apply (a Conv1d without groups)."""
+    return spec.kind == "conv1d" and spec.groups == 1
 
 
-def add_bias(spec: LayerSpec, y: Tensor, bias: Tensor) -> Tensor:
-    """``y + bias`` broadcast over the channel dimension of a layer's output."""
-    if spec.kind == "linear":
-        return y + bias
-    return y + bias.unsqueeze(-1)
+# -- choosing ---------------------------------------------------------------------------------
 
 
-def frozen_dense(
-    spec: LayerSpec, x: Tensor, weight: Tensor, bias: Tensor | None, output_padding: int | None
-) -> Tensor:
-    """A layer call with a weight that needs no gradient (the bias may need one)."""
-    if bias_outside(spec, x, bias):
-        assert bias is not None
-        return add_bias(spec, spec.dense(x, weight, None, output_padding), bias)
-    return spec.dense(x, weight, bias, output_padding)
+def training_costs(
+    spec: LayerSpec, rank: int, shape: tuple[int, ...], needs_dx: bool
+) -> dict[str, int]:
+    """Multiply-adds of one forward and backward pass of each applicable training path."""
+    m, n = spec.matrix_shape
+    p, r, mn = spec.positions(shape), rank, m * n
+    dx = mn * p if needs_dx else 0
+    costs = {"reference": 2 * mn * p + dx + 3 * mn * r}
+    if fast_conv(spec):
+        costs["recompose"] = mn * p + dx + mn * r + 2 * r * (m + n) * p
+        costs["split"] = mn * p + dx + 3 * r * m * p + (3 if needs_dx else 2) * r * n * p
+    return costs
 
 
-def recompose(w_frozen: Tensor, u: Tensor, s: Tensor, vh: Tensor) -> Tensor:
-    """``W_frozen + U diag(s) Vh`` as an (m, n) matrix, differentiable in the factors."""
-    return torch.addmm(w_frozen, u * s, vh)
+def choose(spec: LayerSpec, rank: int, shape: tuple[int, ...], needs_dx: bool) -> str:
+    """The training path with the fewest multiply-adds (see the module doc)."""
+    costs = training_costs(spec, rank, shape, needs_dx)
+    return min(costs, key=lambda name: (costs[name], PATHS.index(name)))
 
 
-def reference(
-    spec: LayerSpec,
-    x: Tensor,
-    f: Factors,
-    bias: Tensor | None,
-    output_padding: int | None = None,
-) -> Tensor:
-    """Recompose the weight, then one ordinary layer call."""
-    weight = recompose(*f).view(spec.weight_shape)
-    return spec.dense(x, weight, bias, output_padding)
+def factorised_is_cheaper(spec: LayerSpec, rank: int, shape: tuple[int, ...]) -> bool:
+    """For a call without factor gradients: frozen part + factorised trainable part
+    (``r (m + n) p``) against recomposition (``m n r``)."""
+    m, n = spec.matrix_shape
+    return spec.factorisable and (m + n) * spec.positions(shape) < m * n
 
 
-def split(
-    spec: LayerSpec,
-    x: Tensor,
-    f: Factors,
-    bias: Tensor | None,
-    output_padding: int | None = None,
-) -> Tensor:
-    """Dense frozen part (no weight gradient) plus the trainable part run factorised."""
-    frozen = frozen_dense(spec, x, f.w_frozen.view(spec.weight_shape), bias, output_padding)
-    return frozen + spec.factorised(x, f.u * f.s, f.vh, output_padding)
+# -- helpers ----------------------------------------------------------------------------------
 
 
-def _padding(spec: LayerSpec) -> tuple[int, int]:
-    """(left, right) input padding of a Conv1d, as F.conv1d applies it."""
+class _Geometry(NamedTuple):
+    """What the Conv1d functions need of a layer (plain numbers: traceable by torch.compile)."""
+
+    kernel: int
+    stride: int
+    padding: int  # symmetric zero padding the convolution applies
+    dilation: int
+
+
+def _geometry(spec: LayerSpec) -> tuple[_Geometry, tuple[int, int] | None]:
+    """The convolution's geometry, and an explicit (left, right) padding to apply first when the
+    padding is not symmetric zeros (padding modes, asymmetric "same")."""
+    left, right = spec.conv_padding()
+    explicit = None
     if spec.padding_mode != "zeros":
-        left, right = spec.reversed_padding
-        return left, right
-    if spec.padding == "valid":
-        return 0, 0
-    if spec.padding == "same":
-        total = spec.dilation * (spec.kernel_size - 1)
-        return total // 2, total - total // 2
-    return int(spec.padding), int(spec.padding)
+        explicit = (0, 0)  # pad_input applies the mode's padding
+    elif left != right:
+        explicit, left = (left, right), 0
+    return _Geometry(spec.kernel_size, spec.stride, left, spec.dilation), explicit
 
 
-def _columns(spec: LayerSpec, xp: Tensor) -> Tensor:
-    """im2col of a padded input: (B * L_out, C_in * k), columns in the weight's order."""
-    k, d, stride = spec.kernel_size, spec.dilation, spec.stride
-    windows = xp.unfold(2, d * (k - 1) + 1, stride)  # (B, C, L_out, span)
-    if d > 1:
-        windows = windows[..., ::d]
-    return windows.permute(0, 2, 1, 3).reshape(-1, xp.shape[1] * k)
+def _columns(x: Tensor, g: _Geometry) -> Tensor:
+    """im2col: (B * L_out, C * k) rows of the (zero-padded) input, columns in weight order."""
+    if g.padding:
+        x = F.pad(x, (g.padding, g.padding))
+    if g.kernel == 1:
+        x = x[:, :, :: g.stride] if g.stride > 1 else x
+        return x.transpose(1, 2).reshape(-1, x.shape[1])
+    windows = x.unfold(2, g.dilation * (g.kernel - 1) + 1, g.stride)  # (B, C, L_out, span)
+    if g.dilation > 1:
+        windows = windows[..., :: g.dilation]
+    return windows.permute(0, 2, 1, 3).reshape(-1, x.shape[1] * g.kernel)
 
 
-class _SplitGemm(torch.autograd.Function):
-    """The split path for Conv1d with the trainable part as plain matrix products.
+def _input_grad(dy: Tensor, x: Tensor, weight: Tensor, g: _Geometry) -> Tensor:
+    """The input gradient of a convolution (no weight or bias gradient: see functional.py)."""
+    return _conv_backward(
+        dy, x, weight, None, [g.stride], [g.padding], [g.dilation], False, [0], 1,
+        [True, False, False],
+    )[0]  # fmt: skip
 
-    oneDNN runs small convolutions on short sequences slowly (its weight gradient reached 14-24
-    GMAC/s at length 4 on these CPUs, against 60-70 for a matrix product), so the trainable part
-    is computed on the unfolded input: ``Z = X_col Vh^T``, ``Y_t = Z (U diag(s))^T``, and in
-    backward ``dVh = dZ^T X_col``, ``dU diag(s) = dY^T Z``. The input gradients (frozen part
-    from ``dy``, trainable part from ``dZ``) are oneDNN input-gradient calls, which skip the
-    zero padding (folding ``dZ Vh`` back cost 4 ns per element here, more than the call). The
-    frozen forward keeps the convolution's own zero padding: on pre-padded input oneDNN was
-    20-45% slower at length 4, because it then multiplies the padding zeros too. ``X_col`` is
-    rebuilt in backward rather than kept, so the saved activations grow only by ``Z``.
-    """
+
+def _rows(dy: Tensor) -> Tensor:
+    """(B, m, L) -> (B * L, m): one row per output position."""
+    return dy.transpose(1, 2).reshape(-1, dy.shape[1])
+
+
+def _factor_grads(gp: Tensor, u: Tensor, s: Tensor) -> tuple[Tensor, Tensor]:
+    """Gradients of u and s from the gradient of ``P = u * s``."""
+    return gp * s, (gp * u).sum(0)
+
+
+def _compute_dtype(x: Tensor) -> torch.dtype | None:
+    """The autocast dtype when autocast is on for x's device, else None."""
+    device = x.device.type
+    if torch.is_autocast_enabled(device):
+        return torch.get_autocast_dtype(device)
+    return None
+
+
+# -- the Conv1d training functions ------------------------------------------------------------
+
+
+class _ReferenceConv(torch.autograd.Function):
+    """``reference`` for Conv1d as one autograd node: recompose, convolve; dense gradients from
+    the library, projected onto the factors."""
 
     @staticmethod
-    def forward(ctx, x, w_frozen, u, s, vh, spec, conv_pad, col_pad):  # type: ignore[override]
-        weight = w_frozen.view(spec.weight_shape)
-        y = torch.nn.functional.conv1d(x, weight, None, spec.stride, conv_pad, spec.dilation)
-        batch, m, length = y.shape
-        xp = torch.nn.functional.pad(x, (col_pad, col_pad)) if col_pad else x
-        z = _columns(spec, xp) @ vh.t()
-        y += (z @ (u * s).t()).view(batch, length, m).transpose(1, 2)
-        ctx.spec, ctx.conv_pad, ctx.col_pad = spec, conv_pad, col_pad
-        ctx.save_for_backward(x, w_frozen, u, s, vh, z)
+    def forward(ctx, x, w_frozen, u, s, vh, bias, g, dtype):  # type: ignore[override]
+        p = u * s
+        weight = torch.addmm(w_frozen, p, vh).view(u.shape[0], x.shape[1], g.kernel)
+        if dtype is not None:
+            x, weight = x.to(dtype), weight.to(dtype)
+            bias = None if bias is None else bias.to(dtype)
+        y = F.conv1d(x, weight, bias, g.stride, g.padding, g.dilation)
+        ctx.save_for_backward(x, weight, u, s, vh, p)
+        ctx.g, ctx.has_bias = g, bias is not None
         return y
 
     @staticmethod
     def backward(ctx, dy):  # type: ignore[override]
-        x, w_frozen, u, s, vh, z = ctx.saved_tensors
-        spec: LayerSpec = ctx.spec
-        pad = ctx.col_pad
-        batch, m, length = dy.shape
-        dy_rows = dy.transpose(1, 2).reshape(batch * length, m)
-        dus = dy_rows.t() @ z
-        dz = dy_rows @ (u * s)
-        xp = torch.nn.functional.pad(x, (pad, pad)) if pad else x
-        dvh = dz.t() @ _columns(spec, xp)
+        x, weight, u, s, vh, p = ctx.saved_tensors
+        g = ctx.g
+        dy = dy.to(weight.dtype)
+        dx, dw, db = _conv_backward(
+            dy, x, weight, [weight.shape[0]] if ctx.has_bias else None, [g.stride], [g.padding],
+            [g.dilation], False, [0], 1, [ctx.needs_input_grad[0], True, ctx.has_bias],
+        )  # fmt: skip
+        dw = dw.view(u.shape[0], -1).to(u.dtype)
+        gp = dw @ vh.t()
+        gu, gs = _factor_grads(gp, u, s)
+        db = db.to(u.dtype) if ctx.has_bias else None
+        return dx, None, gu, gs, p.t() @ dw, db, None, None
+
+
+class _RecomposeConv(torch.autograd.Function):
+    """``recompose``: the reference forward; input gradient from the library, factor gradients
+    from products on the unfolded input."""
+
+    @staticmethod
+    def forward(ctx, x, w_frozen, u, s, vh, bias, g, dtype):  # type: ignore[override]
+        p = u * s
+        weight = torch.addmm(w_frozen, p, vh).view(u.shape[0], x.shape[1], g.kernel)
+        if dtype is not None:
+            x, weight = x.to(dtype), weight.to(dtype)
+            bias = None if bias is None else bias.to(dtype)
+        y = F.conv1d(x, weight, bias, g.stride, g.padding, g.dilation)
+        ctx.save_for_backward(x, weight, u, s, vh, p)
+        ctx.g, ctx.has_bias = g, bias is not None
+        return y
+
+    @staticmethod
+    def backward(ctx, dy):  # type: ignore[override]
+        x, weight, u, s, vh, p = ctx.saved_tensors
+        g = ctx.g
+        dy = dy.to(weight.dtype)
+        dx = _input_grad(dy, x, weight, g) if ctx.needs_input_grad[0] else None
+        rows = _rows(dy)
+        db = rows.sum(0, dtype=u.dtype) if ctx.has_bias else None
+        cols = _columns(x, g)
+        low = rows.dtype
+        z = cols @ vh.to(low).t()
+        gp = (rows.t() @ z).to(u.dtype)
+        gvh = ((rows @ p.to(low)).t() @ cols).to(u.dtype)
+        gu, gs = _factor_grads(gp, u, s)
+        return dx, None, gu, gs, gvh, db, None, None
+
+
+class _SplitConv(torch.autograd.Function):
+    """``split``: frozen convolution (no weight gradient) plus the trainable part as products on
+    the unfolded input. ``X_col`` is rebuilt in backward rather than kept, so the saved
+    activations grow only by ``Z`` (r channels)."""
+
+    @staticmethod
+    def forward(ctx, x, w_frozen, u, s, vh, bias, g, dtype):  # type: ignore[override]
+        m = u.shape[0]
+        p = u * s
+        frozen = w_frozen.view(m, x.shape[1], g.kernel)
+        if dtype is not None:
+            x, frozen, vh_c, p_c = x.to(dtype), frozen.to(dtype), vh.to(dtype), p.to(dtype)
+            bias = None if bias is None else bias.to(dtype)
+        else:
+            vh_c, p_c = vh, p
+        y = F.conv1d(x, frozen, None, g.stride, g.padding, g.dilation)
+        batch, _, length = y.shape
+        z = _columns(x, g) @ vh_c.t()
+        t = z @ p_c.t() if bias is None else torch.addmm(bias, z, p_c.t())
+        y += t.view(batch, length, m).transpose(1, 2)
+        ctx.save_for_backward(x, frozen, u, s, vh, p, z)
+        ctx.g, ctx.has_bias = g, bias is not None
+        return y
+
+    @staticmethod
+    def backward(ctx, dy):  # type: ignore[override]
+        x, frozen, u, s, vh, p, z = ctx.saved_tensors
+        g = ctx.g
+        low = z.dtype
+        dy = dy.to(low)
+        batch, _, length = dy.shape
+        rows = _rows(dy)
+        db = rows.sum(0, dtype=u.dtype) if ctx.has_bias else None
+        gp = (rows.t() @ z).to(u.dtype)
+        dz = rows @ p.to(low)
+        gvh = (dz.t() @ _columns(x, g)).to(u.dtype)
         dx = None
         if ctx.needs_input_grad[0]:
-            # Both input gradients by oneDNN, which handles the padding: the frozen part's
-            # from dy, the trainable part's from dz (r channels); cheaper than folding dX_col.
             r = vh.shape[0]
-            common = ([spec.stride], [ctx.conv_pad], [spec.dilation], False, [0], 1)
-            weight = w_frozen.view(spec.weight_shape)
-            dx = torch.ops.aten.convolution_backward(
-                dy, x, weight, None, *common, [True, False, False]
-            )[0]
+            dx = _input_grad(dy, x, frozen, g)
             dz_seq = dz.view(batch, length, r).transpose(1, 2).contiguous()
-            vh_kernel = vh.view(r, spec.in_features, spec.kernel_size)
-            dx += torch.ops.aten.convolution_backward(
-                dz_seq, x, vh_kernel, None, *common, [True, False, False]
-            )[0]
-        return dx, None, dus * s, (dus * u).sum(0), dvh, None, None, None
+            dx += _input_grad(dz_seq, x, vh.to(low).view(r, x.shape[1], g.kernel), g)
+        gu, gs = _factor_grads(gp, u, s)
+        return dx, None, gu, gs, gvh, db, None, None
 
 
-def split_gemm(
+_CONV_FUNCTIONS = {"reference": _ReferenceConv, "recompose": _RecomposeConv, "split": _SplitConv}
+
+
+# -- calls ------------------------------------------------------------------------------------
+
+
+def reference(
+    spec: LayerSpec, x: Tensor, w: SplitWeight, bias: Tensor | None, output_padding: int | None
+) -> Tensor:
+    """Recompose the weight, then one ordinary layer call, through autograd (any layer kind)."""
+    weight = torch.addmm(w.w_frozen, w.u * w.s, w.vh).view(spec.weight_shape)
+    return spec.dense(x, weight, bias, output_padding)
+
+
+def train(
+    path: str,
     spec: LayerSpec,
     x: Tensor,
-    f: Factors,
+    w: SplitWeight,
     bias: Tensor | None,
-    output_padding: int | None = None,
+    output_padding: int | None,
 ) -> Tensor:
-    """:class:`_SplitGemm` for Conv1d layers (other kinds use :func:`split`)."""
-    if spec.kind != "conv1d" or not spec.factorisable:
-        return split(spec, x, f, bias, output_padding)
+    """One training call on ``path`` (Conv1d-specific paths fall back to ``reference`` for
+    other layers)."""
+    if not fast_conv(spec):
+        return reference(spec, x, w, bias, output_padding)
     if x.dim() == 2:  # an unbatched (C, L) input
-        return split_gemm(spec, x.unsqueeze(0), f, bias).squeeze(0)
-    left, right = _padding(spec)
-    if spec.padding_mode == "zeros" and left == right:
-        y = _SplitGemm.apply(x, *f, spec, left, left)
-    else:  # padding modes and asymmetric "same": pad explicitly, autograd handles F.pad
-        mode = "constant" if spec.padding_mode == "zeros" else spec.padding_mode
-        xp = torch.nn.functional.pad(x, (left, right), mode=mode)
-        y = _SplitGemm.apply(xp, *f, spec, 0, 0)
-    return y if bias is None else add_bias(spec, y, bias)
+        return train(path, spec, x.unsqueeze(0), w, bias, output_padding).squeeze(0)
+    g, explicit = _geometry(spec)
+    if explicit is not None:
+        x = spec.pad_input(x) if spec.padding_mode != "zeros" else F.pad(x, explicit)
+    dtype = _compute_dtype(x)
+    function = _CONV_FUNCTIONS[path]
+    if dtype is None:
+        return function.apply(x, *w, bias, g, None)
+    with torch.autocast(x.device.type, enabled=False):
+        return function.apply(x, *w, bias, g, dtype)
 
 
-def merged(
+def frozen(
     spec: LayerSpec,
     x: Tensor,
-    f: Factors,
+    w: SplitWeight,
     bias: Tensor | None,
-    output_padding: int | None = None,
+    output_padding: int | None,
+    factorised: bool,
 ) -> Tensor:
-    """One dense forward and input gradient with the recomposed weight (no dense weight
-    gradient); the factor gradients come from the factorised trainable part evaluated on a
-    detached input, whose value is subtracted again so that it adds exactly zero."""
-    with torch.no_grad():
-        weight = recompose(*f).view(spec.weight_shape)
-    y = frozen_dense(spec, x, weight, bias, output_padding)
-    trainable = spec.factorised(x.detach(), f.u * f.s, f.vh, output_padding)
-    return y + (trainable - trainable.detach())
+    """A call without factor gradients (x and the bias may still need one). Grouped layers
+    always recompose (their trainable part does not factor into two layer calls)."""
+    if not factorised or not spec.factorisable:
+        with torch.no_grad():
+            weight = torch.addmm(w.w_frozen, w.u * w.s, w.vh).view(spec.weight_shape)
+        return frozen_dense(spec, x, weight, bias, output_padding)
+    y = frozen_dense(spec, x, w.w_frozen.view(spec.weight_shape), bias, output_padding)
+    u, s, vh = (t.detach() for t in (w.u, w.s, w.vh))
+    if fast_conv(spec) and x.dim() == 3:
+        g, explicit = _geometry(spec)
+        xp = x
+        if explicit is not None:
+            xp = spec.pad_input(x) if spec.padding_mode != "zeros" else F.pad(x, explicit)
+        low = y.dtype
+        t = (_columns(xp.to(low), g) @ vh.to(low).t()) @ (u * s).to(low).t()
+        return y + t.view(y.shape[0], y.shape[2], y.shape[1]).transpose(1, 2)
+    return y + spec.factorised(x, u * s, vh, output_padding).to(y.dtype)
 
 
-COMPUTE = {"reference": reference, "split": split, "split_gemm": split_gemm, "merged": merged}
+__all__ = [
+    "PATHS",
+    "SplitWeight",
+    "add_bias",
+    "choose",
+    "factorised_is_cheaper",
+    "fast_conv",
+    "frozen",
+    "reference",
+    "train",
+    "training_costs",
+]

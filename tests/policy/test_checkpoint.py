@@ -94,3 +94,50 @@ def test_module_to_dtype_keeps_rank_buffer_integer():
     layer.double()
     assert layer.rank.dtype == torch.int64 and layer.u.dtype == torch.float64
     assert layer.w_frozen.dtype == torch.float64
+
+
+@pytest.mark.parametrize("rank", [None, 24, 7, 1])
+@pytest.mark.parametrize("network", ["ours", "diffusers"])
+def test_plain_checkpoint_loads_strictly_at_any_rank(rank, network):
+    """Fine-tuning a pretrained plain policy with DRIFT: its state dict loads strictly into a
+    modulated model at full rank (the weights), or below (loaded, then split at the current
+    rank), and the model then computes what the plain model computes (float32, <= 1e-5)."""
+    if network == "ours":
+        build, inputs = make_unet, unet_inputs(dtype=torch.float32)
+        kwargs = {"dtype": torch.float32}
+
+        def run(m):
+            return m(*inputs)
+    else:
+        build, (x, t) = make_diffusers_unet, diffusers_inputs(dtype=torch.float32)
+        kwargs = {"dtype": torch.float32}
+
+        def run(m):
+            return m(x, t).sample
+
+    pretrained = build(seed=7, **kwargs)
+    state = _save_load(pretrained.state_dict())
+    model = dp.modulate(build(seed=1, **kwargs), rank=rank)
+    ranks = dp.ranks(model)
+    params = {id(p) for p in model.parameters()}
+    result = model.load_state_dict(state, strict=True)
+    assert not result.missing_keys and not result.unexpected_keys
+    assert dp.ranks(model) == ranks  # the current ranks are kept
+    assert {id(p) for p in model.parameters()} == params  # an optimizer stays valid
+    with torch.no_grad():
+        assert rel_err(run(model), run(pretrained)) <= 1e-5
+    # and it trains on from there
+    run(model).square().mean().backward()
+    for _, layer in dp.modulated_layers(model):
+        assert all(p.grad is not None for p in layer.trainable_tensors().values())
+
+
+def test_plain_checkpoint_with_a_wrong_shape_is_reported():
+    state = make_unet(down_dims=(16, 32, 64)).state_dict()
+    state["mid.0.conv1.0.weight"] = torch.zeros(64, 64, 3, dtype=torch.float64)
+    model = dp.modulate(make_unet(down_dims=(16, 32, 64)), rank=4)
+    with pytest.raises(RuntimeError, match=r"mid\.0\.conv1\.0\.weight.*shape"):
+        model.load_state_dict(state)
+    state["mid.0.conv1.0.weight"] = torch.full((64, 64, 5), float("nan"), dtype=torch.float64)
+    with pytest.raises(RuntimeError, match="NaN"):
+        model.load_state_dict(state)

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import copy
+import functools
+
 import pytest
 import torch
-from policy_helpers import optimize, rel_err
+from policy_helpers import make_unet, optimize, rel_err, unet_inputs
 from torch import nn
 
 import drift_policy as dp
+from drift_policy.modulation import split
 
 
 def _layer(rank, shape=(12, 5, 3), seed=0):
@@ -39,7 +43,7 @@ def test_frozen_part_stays_smallest_after_training_and_resplit():
     x = torch.randn(8, 5, 10, dtype=torch.float64)
     optimize(opt, lambda: (layer(x) ** 2).mean(), 5)
     effective = layer.effective_weight().detach().reshape(12, -1)
-    for rank in (3, 9):
+    for rank in (3, 9):  # small layers split exactly
         layer.set_rank(rank)
         sv = torch.linalg.svdvals(effective)
         assert torch.allclose(layer.s.detach(), sv[:rank], rtol=1e-9)
@@ -100,19 +104,109 @@ def test_reorthonormalize_keeps_weights_and_restores_orthonormality():
     assert {id(p) for p in opt.param_groups[0]["params"]} == {id(p) for p in layer.parameters()}
 
 
-def test_gram_route_matches_full_svd_and_falls_back_when_ill_conditioned():
-    from drift_policy.modulation.layer import _top_singular_triplets
-
+@pytest.mark.parametrize("shape", [(30, 80), (80, 30), (200, 600)])
+@pytest.mark.parametrize("rank", [3, 7, 60])
+@pytest.mark.parametrize("decay", [2.0, 8.0])
+def test_split_routes_match_a_full_svd(shape, rank, decay):
+    """Both routes of split_dense (subspace iteration for small ranks, the Gram matrix for
+    large ones) keep the top energy, give orthonormal factors and the exact residual; with
+    well-separated singular values (steep decay) they give the top triplets themselves."""
     torch.manual_seed(0)
-    for shape in ((30, 80), (80, 30)):
-        w = torch.randn(*shape, dtype=torch.float64)
-        u, s, vh = _top_singular_triplets(w, 7)
-        assert torch.allclose(s, torch.linalg.svdvals(w)[:7], rtol=1e-10)
-        assert torch.allclose((u * s) @ vh, _best_rank(w, 7), atol=1e-10)
-    # Rank-deficient: the Gram route would divide by ~0; the full SVD is used.
+    m, n = shape
+    q1, _ = torch.linalg.qr(torch.randn(m, m, dtype=torch.float64))
+    q2, _ = torch.linalg.qr(torch.randn(n, n, dtype=torch.float64))
+    k = min(m, n)
+    sv = torch.logspace(0, -decay, k, dtype=torch.float64)
+    w = (q1[:, :k] * sv) @ q2[:, :k].t()
+    rank = min(rank, k - 1)
+    u, s, vh, frozen = split.split_dense(w, rank)
+    kept = ((u * s) @ vh).square().sum() / sv[:rank].square().sum()
+    assert 0.9999 <= float(kept) <= 1 + 1e-12
+    assert torch.allclose(s, sv[:rank], rtol=1e-4)
+    eye = torch.eye(rank, dtype=torch.float64)
+    assert torch.allclose(u.t() @ u, eye, atol=1e-8) and torch.allclose(vh @ vh.t(), eye, atol=1e-8)
+    assert rel_err(frozen + (u * s) @ vh, w) < 1e-13
+    if decay == 8.0:
+        assert rel_err((u * s) @ vh, _best_rank(w, rank)) < 1e-6
+
+
+def test_rank_deficient_weights_fall_back_to_a_full_svd():
     w = torch.randn(20, 3, dtype=torch.float64) @ torch.randn(3, 40, dtype=torch.float64)
-    u, s, vh = _top_singular_triplets(w, 6)
-    assert torch.isfinite(vh).all() and torch.allclose((u * s) @ vh, w, atol=1e-10)
+    for rank in (2, 6):  # subspace iteration, then the Gram route would divide by ~0
+        u, s, vh, frozen = split.split_dense(w, rank)
+        assert torch.isfinite(vh).all() and torch.isfinite(frozen).all()
+        assert rel_err(frozen + (u * s) @ vh, w) < 1e-12
+    zero = dp.modulate(nn.Conv1d(4, 8, 3), rank=2)
+    with torch.no_grad():
+        zero.u.zero_()
+        zero.w_frozen.zero_()
+    zero.set_rank(1)  # all-zero factors: no Cholesky, no division by zero
+    assert torch.count_nonzero(zero.effective_weight()) == 0
+
+
+@functools.cache
+def _trained_state(rank, steps, dims):
+    model = make_unet(dims, dtype=torch.float32)
+    dp.modulate(model, rank=rank)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    inputs = unet_inputs(batch=16, dtype=torch.float32)
+    target = torch.randn(16, 8, 3, generator=torch.Generator().manual_seed(0))
+    optimize(opt, lambda: (model(*inputs) - target).square().mean(), steps)
+    return model
+
+
+def _trained_unet(rank, steps=40, dims=(64, 128, 256)):
+    """A U-Net trained for ``steps`` Adam steps at lr 1e-3 from a split at ``rank``: its
+    weights have moved well away from the split (a fresh copy per call)."""
+    model = copy.deepcopy(_trained_state(rank, steps, dims))
+    return model, torch.optim.Adam(model.parameters(), lr=1e-3)
+
+
+@pytest.mark.parametrize(("start", "rank"), [(64, 32), (64, 60), (48, 60), (32, 8), (128, 64)])
+def test_rank_change_keeps_the_top_energy_and_the_function(start, rank):
+    """After real Adam steps the trainable part holds at least 0.999 of the exact top-r
+    spectral energy of each weight, and the effective weight is unchanged (float32)."""
+    model, opt = _trained_unet(start)
+    before = {
+        n: layer.effective_weight().detach().reshape(layer.matrix_shape).double()
+        for n, layer in dp.modulated_layers(model)
+    }
+    dp.set_rank(model, rank, optimizer=opt)
+    worst = 1.0
+    for name, layer in dp.modulated_layers(model):
+        assert rel_err(layer.effective_weight().reshape(layer.matrix_shape), before[name]) < 1e-6
+        if layer.is_dense:
+            continue
+        exact = torch.linalg.svdvals(before[name])[: layer.current_rank].square().sum()
+        kept = (layer.u.double() * layer.s.double()) @ layer.vh.double()
+        worst = min(worst, float(kept.square().sum() / exact))
+    assert worst >= 0.999, worst
+
+
+def test_canonical_signs_make_resplits_independent_of_the_factor_signs():
+    """Two replicas with the same weights but triplets of opposite signs (what another
+    decomposition or device may return) re-split into the same factors: what keeps
+    data-parallel processes in step."""
+    model, _ = _trained_unet(32, steps=5, dims=(32, 64, 128))
+    twin = copy.deepcopy(model)
+    flips = 0
+    for _, layer in dp.modulated_layers(twin):
+        if not layer.is_dense:
+            sign = torch.ones(layer.current_rank)
+            sign[::2] = -1.0
+            with torch.no_grad():
+                layer.u.mul_(sign)
+                layer.vh.mul_(sign.unsqueeze(1))
+            flips += 1
+    assert flips >= 10
+    for rank in (24, 40, 8):
+        dp.set_rank(model, rank)
+        dp.set_rank(twin, rank)
+        for (name, a), (_, b) in zip(
+            dp.modulated_layers(model), dp.modulated_layers(twin), strict=True
+        ):
+            for key in ("u", "s", "vh") if not a.is_dense else ("weight",):
+                assert rel_err(getattr(b, key), getattr(a, key)) < 1e-4, (rank, name, key)
 
 
 def _best_rank(w, r):

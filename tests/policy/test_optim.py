@@ -28,11 +28,17 @@ def _trainable(model):
 
 
 @pytest.mark.parametrize("opt_cls", [torch.optim.Adam, torch.optim.AdamW, torch.optim.SGD])
-def test_groups_lr_scheduler_and_tensors_stay_consistent(opt_cls):
+@pytest.mark.parametrize("implementation", ["for-loop", "foreach", "fused"])
+def test_groups_lr_scheduler_and_tensors_stay_consistent(opt_cls, implementation):
     model = make_unet()
     dp.modulate(model)
     inputs = unet_inputs()
     kwargs = {"momentum": 0.9} if opt_cls is torch.optim.SGD else {"amsgrad": True}
+    kwargs |= (
+        {"foreach": {"for-loop": False, "foreach": True}[implementation]}
+        if (implementation != "fused")
+        else {"fused": True}
+    )
     opt = opt_cls(model.parameters(), lr=1e-3, weight_decay=0.01, **kwargs)
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=2, gamma=0.5)
     hyper = {k: v for k, v in opt.param_groups[0].items() if k not in ("params", "lr")}
@@ -250,3 +256,60 @@ def test_optimizer_state_dict_round_trip_after_rank_changes():
     _train(fresh, fresh_opt, 2, inputs)
     for a, b in zip(model.parameters(), fresh.parameters(), strict=True):
         assert rel_err(a, b) < 1e-12  # separate allocations may differ in the last bit
+
+
+@pytest.mark.parametrize(
+    "opt_factory",
+    [
+        lambda p: torch.optim.RMSprop(p, lr=1e-3, momentum=0.9, centered=True),
+        lambda p: torch.optim.Adagrad(p, lr=1e-2),
+        lambda p: torch.optim.NAdam(p, lr=1e-3),
+        lambda p: torch.optim.RAdam(p, lr=1e-3),
+        lambda p: torch.optim.Adam(p, lr=1e-3, fused=True),
+    ],
+)
+def test_other_optimizers_with_known_state_are_carried(opt_factory):
+    model = dp.modulate(make_unet())
+    inputs = unet_inputs()
+    opt = opt_factory(model.parameters())
+    _train(model, opt, 2, inputs)
+    dp.set_rank(model, 6, optimizer=opt)
+    factored = [layer for _, layer in dp.modulated_layers(model) if not layer.is_dense]
+    assert factored
+    for layer in factored:
+        for p in layer.trainable_tensors().values():
+            state = opt.state[p]
+            moments = [v for v in state.values() if isinstance(v, torch.Tensor) and v.dim() > 0]
+            assert moments and all(torch.isfinite(v).all() for v in moments)
+            assert all(v.shape == p.shape for v in moments)
+    _train(model, opt, 1, inputs)
+    assert all(torch.isfinite(p).all() for p in model.parameters())
+
+
+def test_optimizer_with_unknown_state_is_refused():
+    model = dp.modulate(make_unet())
+    opt = torch.optim.Adamax(model.parameters(), lr=1e-3)  # exp_inf: no carrying rule
+    _train(model, opt, 1, unet_inputs())
+    with pytest.raises(dp.OptimizerStateError, match="exp_inf"):
+        dp.set_rank(model, 4, optimizer=opt)
+
+
+def test_rank_change_without_optimizer_warns_once_per_model(recwarn):
+    model = dp.modulate(make_unet(), rank=8)  # modulating comes before building one: silent
+    assert not [w for w in recwarn if issubclass(w.category, dp.DriftPolicyWarning)]
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    dp.set_rank(model, 6, optimizer=opt)
+    assert not [w for w in recwarn if issubclass(w.category, dp.DriftPolicyWarning)]
+    with pytest.warns(dp.DriftPolicyWarning, match="without optimizer=.*never sees the new"):
+        dp.set_rank(model, 4)
+    recwarn.clear()
+    dp.set_rank(model, 3)
+    dp.reorthonormalize(model)
+    assert not [w for w in recwarn if issubclass(w.category, dp.DriftPolicyWarning)]
+    other = dp.modulate(make_unet())
+    with pytest.warns(dp.DriftPolicyWarning):  # once per model, not once per process
+        dp.reorthonormalize(dp.set_rank(other, 5) and other)
+    frozen = dp.modulate(make_unet()).requires_grad_(False)  # nothing trains: nothing to miss
+    recwarn.clear()
+    dp.set_rank(frozen, 4)
+    assert not [w for w in recwarn if issubclass(w.category, dp.DriftPolicyWarning)]

@@ -1,4 +1,5 @@
-"""Every compute path gives the reference path's outputs and gradients; the gradients are right."""
+"""Every compute path gives the reference path's outputs and gradients; the gradients are right;
+the path rule counts the multiply-adds each path really makes."""
 
 from __future__ import annotations
 
@@ -6,15 +7,19 @@ import pytest
 import torch
 from policy_helpers import make_unet, rel_err, unet_inputs
 from torch import nn
+from torch.utils.flop_counter import FlopCounterMode
 
 import drift_policy as dp
-from drift_policy.modulation import paths
+from drift_policy.modulation import paths, set_compute_path
 
 LAYERS = {
     "conv": lambda: nn.Conv1d(6, 10, 5, padding=2),
     "conv_stride_dilation": lambda: nn.Conv1d(6, 10, 3, stride=2, dilation=2, padding=3),
     "conv_reflect": lambda: nn.Conv1d(6, 10, 3, padding=1, padding_mode="reflect"),
+    "conv_circular": lambda: nn.Conv1d(6, 10, 4, padding=2, padding_mode="circular"),
     "conv_same": lambda: nn.Conv1d(6, 10, 3, padding="same", dilation=2),
+    "conv_same_even": lambda: nn.Conv1d(6, 10, 4, padding="same"),  # asymmetric padding
+    "conv_valid_k1_stride": lambda: nn.Conv1d(6, 10, 1, stride=2),
     "conv_no_bias": lambda: nn.Conv1d(6, 10, 1, bias=False),
     "conv_groups": lambda: nn.Conv1d(6, 10, 3, groups=2, padding=1),
     "conv_transpose": lambda: nn.ConvTranspose1d(6, 10, 4, stride=2, padding=1),
@@ -23,8 +28,14 @@ LAYERS = {
 }
 
 
-def _input(kind, requires_grad=True):
-    shape = (3, 7, 6) if kind == "linear" else (3, 6, 11)
+def _layer(name, rank=3, seed=0):
+    torch.manual_seed(seed)
+    base = LAYERS[name]().double()
+    return dp.modulate(base, rank=rank, layers=(type(base),))
+
+
+def _input(kind, requires_grad=True, batch=3):
+    shape = (batch, 7, 6) if kind == "linear" else (batch, 6, 11)
     return torch.randn(*shape, dtype=torch.float64, requires_grad=requires_grad)
 
 
@@ -38,46 +49,90 @@ def _grads(layer, x, dy):
 @pytest.mark.parametrize("name", sorted(LAYERS))
 @pytest.mark.parametrize("needs_input_grad", [True, False])
 def test_paths_match_reference(name, needs_input_grad):
-    torch.manual_seed(0)
-    layer = dp.modulate(LAYERS[name]().double(), rank=3, layers=(type(LAYERS[name]()),))
+    layer = _layer(name)
     x = _input(layer.spec.kind, needs_input_grad)
+    plain = layer.to_plain()
+    with torch.no_grad():
+        y_plain = plain(x)
     layer.path = "reference"
     y_ref = layer(x)
+    assert rel_err(y_ref, y_plain) < 1e-12
     dy = torch.randn_like(y_ref)
     y_ref, g_ref = _grads(layer, x, dy)
-    allowed = [p for p in paths.PATHS if p != "reference"] if layer.spec.factorisable else []
-    for path in allowed:
+    for path in paths.PATHS:
         layer.path = path
         y, g = _grads(layer, x, dy)
         assert rel_err(y, y_ref) < 1e-12, path
         for a, b in zip(g, g_ref, strict=True):
             assert rel_err(a, b) < 1e-11, path
+    # Without factor gradients, both ways of computing (recomposed or factorised) agree too.
     layer.path = "auto"
-    assert layer.choose_path(x) in (["reference", *allowed])
+    for factorised in (False, True):
+        w = paths.SplitWeight(layer.w_frozen, layer.u, layer.s, layer.vh)
+        y = paths.frozen(layer.spec, x, w, layer.bias, None, factorised)
+        assert rel_err(y, y_ref) < 1e-12, factorised
+        if needs_input_grad:
+            (gx,) = torch.autograd.grad(y, x, dy)
+            assert rel_err(gx, g_ref[0]) < 1e-11, factorised
 
 
-@pytest.mark.parametrize("name", ["conv_stride_dilation", "conv_transpose", "linear"])
-def test_reference_gradients_against_finite_differences(name):
-    torch.manual_seed(1)
-    base = LAYERS[name]().double()
-    layer = dp.modulate(base, rank=2, layers=(type(base),))
-    x = _input(layer.spec.kind)
+@pytest.mark.parametrize(
+    "name", ["conv", "conv_stride_dilation", "conv_reflect", "conv_same_even", "linear"]
+)
+def test_gradients_against_finite_differences(name):
+    layer = _layer(name, rank=2, seed=1)
+    x = _input(layer.spec.kind, batch=2)
     frozen = layer.w_frozen.clone()
     spec = layer.spec
-
-    for path in paths.PATHS if spec.factorisable else ("reference",):
+    for path in paths.PATHS:
 
         def f(x, u, s, vh, b, path=path):
-            return paths.COMPUTE[path](spec, x, paths.Factors(frozen, u, s, vh), b)
+            return paths.train(path, spec, x, paths.SplitWeight(frozen, u, s, vh), b, None)
 
         args = (
             x,
-            *(
-                t.detach().clone().requires_grad_()
-                for t in (layer.u, layer.s, layer.vh, layer.bias)
-            ),
+            *(t.detach().clone().requires_grad_() for t in (layer.u, layer.s, layer.vh)),
+            layer.bias.detach().clone().requires_grad_(),
         )
         assert torch.autograd.gradcheck(f, args, eps=1e-6, atol=1e-7), path
+
+
+@pytest.mark.parametrize(
+    ("layer", "shape", "rank"),
+    [
+        (nn.Conv1d(16, 32, 5, padding=2), (8, 16, 12), 4),
+        (nn.Conv1d(64, 64, 3, stride=2, padding=1), (4, 64, 16), 16),
+        (nn.Conv1d(24, 8, 1), (4, 24, 9), 3),
+        (nn.Conv1d(8, 12, 3, dilation=2, padding=2), (2, 8, 10), 5),
+    ],
+)
+@pytest.mark.parametrize("needs_dx", [True, False])
+def test_the_rule_counts_the_multiply_adds_each_path_makes(layer, shape, rank, needs_dx):
+    """The rule compares ``paths.training_costs``; PyTorch's flop counter sees exactly those
+    multiply-adds (matrix products and convolutions) in a forward and backward pass."""
+    modulated = dp.modulate(layer, rank=rank)
+    x = torch.randn(shape, requires_grad=needs_dx)
+    costs = paths.training_costs(modulated.spec, rank, shape, needs_dx)
+    assert set(costs) == set(paths.PATHS)
+    for path in paths.PATHS:
+        modulated.path = path
+        with FlopCounterMode(display=False) as counter:
+            modulated(x).square().sum().backward()
+        assert counter.get_total_flops() == 2 * costs[path], path
+    modulated.path = "auto"
+    assert modulated.choose_path(x) == min(costs, key=costs.get)
+
+
+def test_the_rule_picks_what_the_shapes_favour():
+    """Large, short, low rank: no recomposition; small and long: the plain layer's kernels."""
+    wide = dp.modulate(nn.Conv1d(1024, 1024, 5, padding=2), rank=32)
+    assert wide.choose_path(torch.empty(64, 1024, 4, requires_grad=True)) == "split"
+    long = dp.modulate(nn.Conv1d(32, 32, 5, padding=2), rank=16)
+    assert long.choose_path(torch.empty(64, 32, 16, requires_grad=True)) == "reference"
+    middle = dp.modulate(nn.Conv1d(256, 256, 5, padding=2), rank=64)
+    assert middle.choose_path(torch.empty(256, 256, 4, requires_grad=True)) == "recompose"
+    other = dp.modulate(nn.ConvTranspose1d(64, 64, 4, 2, 1), rank=4, layers=(nn.ConvTranspose1d,))
+    assert paths.training_costs(other.spec, 4, (8, 64, 4), True).keys() == {"reference"}
 
 
 def test_gradients_reach_exactly_the_trainable_factors_and_biases():
@@ -113,7 +168,7 @@ def test_whole_network_paths_agree():
         model = make_unet((16, 32, 64))
         model.load_state_dict(base.state_dict())
         dp.modulate(model, rank=6)
-        dp.set_compute_path(model, path)
+        set_compute_path(model, path)
         loss = model(*inputs).square().mean()
         loss.backward()
         results[path] = (loss.detach(), [p.grad for p in model.parameters()])
@@ -122,29 +177,8 @@ def test_whole_network_paths_agree():
         assert rel_err(loss, loss_ref) < 1e-12, path
         for a, b in zip(grads, grads_ref, strict=True):
             assert rel_err(a, b) < 1e-10, path
-
-
-def test_inference_cache_follows_optimizer_steps_and_rank_changes():
-    torch.manual_seed(0)
-    layer = dp.modulate(nn.Conv1d(4, 6, 3, padding=1).double(), rank=2)
-    x = torch.randn(2, 4, 9, dtype=torch.float64)
-    opt = torch.optim.SGD(layer.parameters(), lr=0.1)
-    for _ in range(3):
-        with torch.no_grad():
-            cached = layer(x)
-        layer.path = "reference"
-        assert rel_err(cached, layer(x)) < 1e-14
-        opt.zero_grad()
-        layer(x).square().sum().backward()
-        opt.step()
-        with torch.no_grad():
-            assert rel_err(layer(x), cached) > 1e-6  # the step is visible, not a stale cache
-    dp.set_rank(nn.Sequential(layer), 4)
-    with torch.no_grad():
-        a = layer(x)
-    layer.to(torch.float32).to(torch.float64)
-    with torch.no_grad():
-        assert rel_err(layer(x), a) < 1e-6
+    with pytest.raises(ValueError, match="path must be one of"):
+        set_compute_path(model, "merged")
 
 
 def test_frozen_weight_bias_outside_matches_plain():
@@ -163,29 +197,10 @@ def test_frozen_weight_bias_outside_matches_plain():
     assert rel_err(gx, gx_ref) < 1e-13 and rel_err(gb, gb_ref) < 1e-13
 
 
-def test_geometry_counts_the_taps_on_real_input():
-    from drift_policy.modulation.spec import LayerSpec
-
-    spec = LayerSpec.from_layer(nn.Conv1d(8, 8, 5, padding=2), "c")
-    geo = spec.geometry((64, 8, 4))
-    assert (geo.positions, geo.length) == (256, 4)
-    assert geo.valid_fraction == pytest.approx(14 / 20)  # 3 + 4 + 4 + 3 of 4 * 5 taps
-    assert spec.geometry((2, 8, 400)).valid_fraction > 0.99
-    strided = LayerSpec.from_layer(nn.Conv1d(8, 8, 3, stride=2, padding=1), "d")
-    assert strided.geometry((1, 8, 16)).positions == 8
-    lin = LayerSpec.from_layer(nn.Linear(8, 3), "l")
-    assert lin.geometry((5, 7, 8)).positions == 35
-
-
-def test_cost_model_prefers_factorised_paths_only_at_low_rank():
-    from drift_policy.modulation.cost_model import CPU_COST_MODEL as cost
-    from drift_policy.modulation.spec import LayerSpec
-
-    spec = LayerSpec.from_layer(nn.Conv1d(1024, 1024, 5, padding=2), "big")
-    shape = (64, 1024, 4)
-    plain = cost.estimate(spec, 1024, shape, "dense")
-    frozen = cost.estimate(spec, 1024, shape, "frozen")
-    low = min(cost.estimate(spec, 32, shape, p) for p in paths.PATHS)
-    high = min(cost.estimate(spec, 1000, shape, p) for p in paths.PATHS)
-    assert frozen < low < plain < high
-    assert cost.choose(spec, 32, shape) in ("split", "split_gemm")
+def test_unbatched_input():
+    layer = _layer("conv")
+    x = torch.randn(6, 11, dtype=torch.float64)
+    y_ref = layer.to_plain()(x)
+    for path in paths.PATHS:
+        layer.path = path
+        assert rel_err(layer(x), y_ref) < 1e-12, path

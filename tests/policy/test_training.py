@@ -15,6 +15,7 @@ from policy_helpers import (
 )
 
 import drift_policy as dp
+from drift_policy.modulation import set_compute_path
 from drift_policy.modulation.paths import PATHS
 
 
@@ -31,7 +32,7 @@ def _denoising_batch(batch=16, seed=0, dtype=torch.float32):
 def test_adam_steps_lower_the_loss_at_reduced_rank(path):
     model = make_unet((32, 64, 128), dtype=torch.float32)
     dp.modulate(model, rank=16)
-    dp.set_compute_path(model, path)
+    set_compute_path(model, path)
     frozen = {
         n: layer.w_frozen.clone() for n, layer in dp.modulated_layers(model) if not layer.is_dense
     }

@@ -25,8 +25,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-#: (U, s, Vh) of a layer's trainable part; None stands for a dense trainable weight.
-Factors = tuple[Tensor, Tensor, Tensor]
+#: (U, s, Vh) of a layer's trainable part, in float64; None stands for a dense trainable weight.
+TrainableFactors = tuple[Tensor, Tensor, Tensor]
 Moments = dict[str, Tensor]
 
 
@@ -40,7 +40,7 @@ class MomentMap:
     """Maps the moments of one layer's old trainable tensors (``{"weight": W-shaped (m, n)}``
     or ``{"u", "s", "vh"}``) to moments of its new ones. All tensors in float64."""
 
-    def __init__(self, old: Factors | None, new: Factors | None) -> None:
+    def __init__(self, old: TrainableFactors | None, new: TrainableFactors | None) -> None:
         if old is None and new is None:
             raise ValueError("MomentMap: a dense layer stays dense; nothing to map")
         self.old, self.new = old, new

@@ -11,13 +11,22 @@ ones. :func:`rebind_optimizer` then edits the optimizer in place:
 - ``moments="project"`` (the default) carries the optimizer state over: first moments
   (``exp_avg``, ``momentum_buffer``, ``grad_avg``) linearly, second moments (``exp_avg_sq``,
   ``max_exp_avg_sq``, ``square_avg``, ``sum``) with squared coefficients, then floored so that
-  Adam's bias-corrected ``v >= m^2`` (see :mod:`drift_policy.modulation.transport`); the step
+  Adam's bias-corrected ``v >= m^2`` (see :mod:`drift_policy.optim.transport`); the step
   count is kept. ``moments="reset"`` drops the state of re-split layers: their tensors start
   as fresh Adam parameters (step 0, zero moments).
 
 If the optimizer was built from ``model.parameters()``, its parameter order afterwards is again
 ``model.parameters()``'s order, so ``optimizer.state_dict()`` restores into a fresh optimizer
 built the same way on a model restored from ``model.state_dict()``.
+
+Which optimizers are carried: every ``torch.optim`` optimizer whose per-element state is among
+the keys above, in any implementation (for-loop, ``foreach=True``, ``fused=True``: the state
+layout is the same): Adam, AdamW (``amsgrad`` too), NAdam, RAdam, SGD with momentum, RMSprop
+(its momentum buffer, which holds preconditioned steps rather than gradients, restarts at zero;
+centered RMSprop's variance is kept non-negative), Adagrad. Scalar state (``step``, NAdam's
+``mu_product``) is kept. Any other per-element state (Adamax's ``exp_inf``, Adadelta's
+``acc_delta``, ...) raises :class:`~drift_policy.OptimizerStateError` before anything changes;
+pass ``moments="reset"`` to start those tensors fresh instead.
 """
 
 from __future__ import annotations
@@ -28,9 +37,9 @@ from typing import Literal
 import torch
 from torch import Tensor, nn
 
+from drift_policy.adapted.layer import Replacement
 from drift_policy.exceptions import DriftPolicyError, OptimizerStateError
-from drift_policy.modulation.layer import Resplit
-from drift_policy.modulation.transport import Factors, MomentMap, floor_second_moment
+from drift_policy.optim.transport import MomentMap, TrainableFactors, floor_second_moment
 
 MomentPolicy = Literal["project", "reset"]
 MOMENT_POLICIES = ("project", "reset")
@@ -65,7 +74,7 @@ def check_optimizer(
                 )
 
 
-def _factors(tensors: dict[str, nn.Parameter]) -> Factors | None:
+def _factors(tensors: dict[str, nn.Parameter]) -> TrainableFactors | None:
     if "weight" in tensors:
         return None
     return tuple(tensors[k].detach().to(torch.float64) for k in ("u", "s", "vh"))  # type: ignore[return-value]
@@ -75,7 +84,7 @@ def _matrix(value: Tensor, m: int) -> Tensor:
     return value.detach().reshape(m, -1).to(torch.float64)
 
 
-def carry_state(optimizer: torch.optim.Optimizer, change: Resplit, group: dict) -> dict:
+def carry_state(optimizer: torch.optim.Optimizer, change: Replacement, group: dict) -> dict:
     """Optimizer state for the new tensors of ``change`` (name -> state dict)."""
     states = {name: optimizer.state.get(p, {}) for name, p in change.old.items()}
     keys = {k for state in states.values() for k in state}
@@ -87,6 +96,12 @@ def carry_state(optimizer: torch.optim.Optimizer, change: Resplit, group: dict) 
     for key in sorted(keys):
         values = {name: state.get(key) for name, state in states.items()}
         present = {n: v for n, v in values.items() if isinstance(v, Tensor)}
+        if key == "momentum_buffer" and isinstance(optimizer, torch.optim.RMSprop):
+            # RMSprop's buffer accumulates preconditioned steps, not gradients: no rule carries
+            # it; it starts at zero (a few steps rebuild it).
+            for name, target in change.new.items():
+                out[name][key] = torch.zeros_like(target, memory_format=torch.contiguous_format)
+            continue
         if key in FIRST_MOMENT_KEYS or key in SECOND_MOMENT_KEYS:
             if not present:
                 continue
@@ -116,6 +131,8 @@ def carry_state(optimizer: torch.optim.Optimizer, change: Resplit, group: dict) 
                 state["max_exp_avg_sq"] = torch.maximum(
                     state["max_exp_avg_sq"], state["exp_avg_sq"]
                 )
+        if "grad_avg" in state and "square_avg" in state:  # centered RMSprop: variance >= 0
+            state["square_avg"] = torch.maximum(state["square_avg"], state["grad_avg"].square())
     return out
 
 
@@ -129,7 +146,7 @@ def _positions(optimizer: torch.optim.Optimizer) -> dict[int, tuple[int, int]]:
 
 def rebind_optimizer(
     optimizer: torch.optim.Optimizer,
-    changes: Iterable[Resplit],
+    changes: Iterable[Replacement],
     moments: MomentPolicy = "project",
 ) -> None:
     """Replace the re-split tensors of ``changes`` inside ``optimizer`` (see module doc)."""

@@ -1,0 +1,85 @@
+"""The common base of rank-modulated and LoRA layers, and the record of what a change replaced."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from torch import Tensor, nn
+
+from drift_policy.adapted.spec import LayerSpec
+from drift_policy.exceptions import InvalidRankError
+
+
+def check_rank(rank: object, where: str) -> int:
+    """``rank`` as an int >= 1, or InvalidRankError naming ``where`` and the value."""
+    if isinstance(rank, bool) or not hasattr(rank, "__index__"):
+        raise InvalidRankError(f"{where}: rank must be an integer, got {rank!r}")
+    value = int(rank.__index__())  # type: ignore[attr-defined]
+    if value < 1:
+        raise InvalidRankError(f"{where}: rank must be >= 1, got {value}")
+    return value
+
+
+@dataclasses.dataclass
+class Replacement:
+    """Which trainable tensors of one layer a change replaced, and by what.
+
+    A rank change (``u``, ``s``, ``vh`` or ``weight`` before and after), a re-orthonormalisation,
+    a LoRA injection (``{"weight"}`` replaced by ``{"up", "down"}``) or a LoRA re-injection.
+    ``old`` and ``new`` map parameter names to the tensors; the old tensors keep their values,
+    so :func:`drift_policy.rebind_optimizer` can carry optimizer state over.
+    """
+
+    layer: nn.Module
+    name: str
+    old_rank: int
+    new_rank: int
+    old: dict[str, nn.Parameter]
+    new: dict[str, nn.Parameter]
+
+
+#: The name this record had before it also described LoRA injections.
+Resplit = Replacement
+
+
+class AdaptedLayer(nn.Module):
+    """A Conv1d / ConvTranspose1d / Linear replaced by this package: its settings (``spec``),
+    its name in the model (for messages), and an int64 ``rank`` buffer that state dicts carry.
+
+    Subclasses provide ``effective_weight()`` (the weight they compute with, shaped like the
+    plain layer's), ``weight_terms()``, ``trainable_tensors()`` and ``to_plain()``.
+    """
+
+    spec: LayerSpec
+    module_name: str
+    rank: Tensor
+
+    @property
+    def matrix_shape(self) -> tuple[int, int]:
+        """(m, n) of the weight seen as a matrix (see :mod:`drift_policy.adapted.spec`)."""
+        return self.spec.matrix_shape
+
+    @property
+    def max_rank(self) -> int:
+        """The layer's full rank, min(m, n)."""
+        return self.spec.max_rank
+
+    @property
+    def current_rank(self) -> int:
+        return int(self.rank)
+
+    def effective_weight(self) -> Tensor:
+        raise NotImplementedError
+
+    def weight_terms(self) -> tuple[Tensor, Tensor, Tensor, float] | None:
+        """``(base, left, right, scale)`` with the effective weight matrix equal to
+        ``base + scale * left @ right`` (base m x n, left m x r, right r x n), or None when the
+        layer holds one dense weight. Lets callers (the EMA) work at the cost of the factors
+        without recomposing."""
+        raise NotImplementedError
+
+    def trainable_tensors(self) -> dict[str, nn.Parameter]:
+        raise NotImplementedError
+
+    def to_plain(self) -> nn.Module:
+        raise NotImplementedError

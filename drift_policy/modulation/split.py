@@ -1,0 +1,221 @@
+"""Splitting a weight matrix W (m x n) into its top-r singular triplets and the frozen rest.
+
+Three routes, all ending in an exact residual (``W_frozen = W - U diag(s) Vh``, so the layer's
+function is preserved up to float rounding whatever the accuracy of the triplets):
+
+- :func:`split_dense`, from a dense weight (the first split, or a plain checkpoint): a
+  randomized range finder with one power iteration when the rank is small against the matrix,
+  else the eigendecomposition of the smaller Gram matrix. The routes are chosen by counting
+  multiply-adds. The range finder's test matrix comes from a fixed seed, so nothing depends on
+  (or consumes) the global random state.
+- :func:`resplit_down`, a rank decrease (or a re-split at the same rank) of a factored layer:
+  the previous factors are an excellent start. The top triplets of the trainable part
+  ``T = U diag(s) Vh`` come from its own small SVD (Cholesky of the r x r Gram matrices of U and
+  Vh, SVD of the r x r core), costing about 2 (m + n) r^2 multiply-adds instead of several
+  passes over W; the directions dropped from T join the frozen part, ``W_frozen + T_dropped``.
+  The frozen part keeps the directions it held; the new split is the top-r of T, which is the
+  top-r of W as long as the frozen part's directions stay below the kept ones (what it was
+  built to hold); the tests and ``benchmarks/set_rank.py`` compare the kept energy against an
+  exact SVD of W.
+- :func:`resplit_up`, a rank increase below full rank: the old trainable subspace plus the top
+  directions of the frozen part (range finder on W_frozen), then an exact Rayleigh-Ritz step.
+
+Large products run in the weight's dtype (float16/bfloat16 in float32); the small r x r
+problems run in float64. Every result has a canonical sign (the largest entry of each left
+singular vector is positive): two layers with the same weight split into the same factors,
+whatever the route and whatever sign a decomposition returned, which makes re-splits
+deterministic and keeps data-parallel replicas in step.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+F64 = torch.float64
+#: Seed of the range finder's Gaussian test matrix (a local generator: global RNG untouched).
+_SEED = 0x5EED
+#: Stop the subspace iteration when one more step adds less than this share of the kept
+#: energy; give up (and split exactly) after this many power steps.
+_TOLERANCE = 5e-5
+_MAX_STEPS = 8
+
+
+def working_dtype(dtype: torch.dtype) -> torch.dtype:
+    """The dtype large products run in: the weight's, or float32 for 16-bit weights."""
+    return dtype if dtype in (torch.float32, torch.float64) else torch.float32
+
+
+def canonical_signs(u: Tensor, vh: Tensor) -> tuple[Tensor, Tensor]:
+    """Flip each triplet so that the largest-magnitude entry of its left vector is positive."""
+    rank = u.shape[1]
+    if rank == 0:
+        return u, vh
+    pivot = u.abs().argmax(dim=0)
+    signs = torch.sign(u[pivot, torch.arange(rank, device=u.device)])
+    signs[signs == 0] = 1.0
+    return u * signs, vh * signs.unsqueeze(1)
+
+
+def _eigh_desc(gram: Tensor) -> tuple[Tensor, Tensor]:
+    """Eigenvalues (descending, clamped at 0) and eigenvectors of a symmetric matrix, in f64."""
+    evals, evecs = torch.linalg.eigh(gram.to(F64))
+    return evals.flip(0).clamp_min(0.0), evecs.flip(1)
+
+
+def _orth(y: Tensor) -> Tensor:
+    return torch.linalg.qr(y, mode="reduced")[0]
+
+
+def _full_svd(matrix: Tensor, rank: int) -> tuple[Tensor, Tensor, Tensor]:
+    """The exact (slow) route, for ill-conditioned or rank-deficient splits."""
+    u, s, vh = torch.linalg.svd(matrix.to(F64), full_matrices=False)
+    return u[:, :rank], s[:rank], vh[:rank]
+
+
+def _well_conditioned(s: Tensor, dtype: torch.dtype) -> bool:
+    """Whether dividing by ``s`` is safe: s_r / s_1 well above the Gram route's error."""
+    if s.numel() == 0 or not bool(s[0] > 0):
+        return False
+    floor = 1e-6 if dtype == F64 else 3e-3
+    return bool(s[-1] >= floor * s[0])
+
+
+def _top_from_gram(matrix: Tensor, rank: int) -> tuple[Tensor, Tensor, Tensor, Tensor] | None:
+    """Top triplets from the eigendecomposition of the smaller Gram matrix, and the frozen rest
+    computed from whichever side is cheaper (the kept or the dropped eigenvectors)."""
+    m, n = matrix.shape
+    wide = m <= n
+    side = matrix if wide else matrix.t()  # (short, long)
+    evals, evecs = _eigh_desc(side @ side.t())
+    s = evals[:rank].sqrt()
+    if not _well_conditioned(s, matrix.dtype):
+        return None
+    top = evecs[:, :rank].to(matrix.dtype)
+    other = top.t() @ side / s.to(matrix.dtype).unsqueeze(1)  # (rank, long)
+    short = side.shape[0]
+    if 2 * (short - rank) < rank:  # project onto the dropped eigenvectors: fewer products
+        bottom = evecs[:, rank:].to(matrix.dtype)
+        rest = bottom @ (bottom.t() @ side)
+    else:
+        rest = torch.addmm(side, top * s.to(matrix.dtype), other, alpha=-1.0)
+    if wide:
+        return top, s, other, rest
+    return other.t(), s, top.t(), rest.t()
+
+
+def _subspace_size(rank: int, short: int) -> int:
+    """Columns of the subspace iteration: twice the rank, at least 32 beyond it (measured on
+    random-like spectra: with less oversampling the kept energy stalls below 0.999)."""
+    return min(short, max(2 * rank, rank + 32))
+
+
+def _iterate(weight: Tensor, start: Tensor, rank: int) -> tuple[Tensor, Tensor, Tensor] | None:
+    """Subspace iteration from ``start`` (m x k) with Rayleigh-Ritz after every step, until
+    the top-``rank`` Ritz energy rises by less than ``_TOLERANCE`` (relative); None if it has
+    not converged after ``_MAX_STEPS`` power steps or the split is ill-conditioned.
+
+    Each step costs two products with the weight (``Z = W^T Q``, then ``Q = orth(W Z)``); the
+    Ritz values come from the k x k matrix ``Z^T Z`` and the triplets from ``Q`` and ``Z``."""
+    q = _orth(start)
+    previous = 0.0
+    for step in range(_MAX_STEPS + 1):
+        z = weight.t() @ q  # (n, k): B = Q^T W = Z^T
+        evals, evecs = _eigh_desc(z.t() @ z)
+        energy = float(evals[:rank].sum())
+        if step > 0 and energy - previous <= _TOLERANCE * energy:
+            s = evals[:rank].sqrt()
+            if not _well_conditioned(s, weight.dtype):
+                return None
+            ub = evecs[:, :rank].to(weight.dtype)
+            vh = (z @ ub).t() / s.to(weight.dtype).unsqueeze(1)
+            return q @ ub, s, vh
+        previous = energy
+        if step < _MAX_STEPS:
+            q = _orth(weight @ z)
+    return None
+
+
+def _finish(
+    weight: Tensor, found: tuple[Tensor, Tensor, Tensor]
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    u, s, vh = found
+    u, vh = canonical_signs(u, vh)
+    s = s.to(weight.dtype)
+    return u, s, vh, torch.addmm(weight, u * s, vh, alpha=-1.0)
+
+
+def _exact(weight: Tensor, rank: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The exact split: the Gram route, or a full SVD when that is ill-conditioned."""
+    result = _top_from_gram(weight, rank) if min(weight.shape) > 1 else None
+    if result is None:
+        u64, s64, vh64 = _full_svd(weight, rank)
+        u, s, vh = u64.to(weight.dtype), s64.to(weight.dtype), vh64.to(weight.dtype)
+        u, vh = canonical_signs(u, vh)
+        return u, s, vh, torch.addmm(weight, u * s, vh, alpha=-1.0)
+    u, s64, vh, frozen = result
+    u, vh = canonical_signs(u, vh)
+    return u, s64.to(weight.dtype), vh, frozen
+
+
+def split_dense(matrix: Tensor, rank: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``(u, s, vh, frozen)`` of a dense matrix at ``rank`` (see the module doc).
+
+    ``u`` (m x r), ``s`` (r), ``vh`` (r x n) and ``frozen`` (m x n) are in the working dtype,
+    with ``frozen = matrix - u diag(s) vh``.
+    """
+    work = matrix.to(working_dtype(matrix.dtype))
+    m, n = work.shape
+    k = _subspace_size(rank, min(m, n))
+    if 2 * k <= min(m, n):  # a small subspace: the range finder, then subspace iteration
+        g = torch.Generator(device=work.device).manual_seed(_SEED)
+        omega = torch.randn(n, k, generator=g, device=work.device, dtype=work.dtype)
+        found = _iterate(work, work @ omega, rank)
+        if found is not None:
+            return _finish(work, found)
+    return _exact(work, rank)
+
+
+def resplit(
+    u: Tensor, s: Tensor, vh: Tensor, frozen: Tensor, rank: int
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``(u, s, vh, frozen)`` at ``rank`` (below full rank, up or down) from a split at another
+    (or the same) rank: subspace iteration started from the previous trainable directions
+    (those with the largest ``s`` first), completed by range-finder directions of the frozen
+    part (a training step can lift a frozen direction above a trainable one)."""
+    dtype = working_dtype(u.dtype)
+    u, s, vh, frozen = (t.to(dtype) for t in (u, s, vh, frozen))
+    weight = torch.addmm(frozen, u * s, vh)
+    m, n = weight.shape
+    k = _subspace_size(rank, min(m, n))
+    if 2 * k <= min(m, n):
+        order = torch.argsort(s, descending=True)[:k]
+        parts = [u[:, order]]
+        if k > order.numel():
+            g = torch.Generator(device=frozen.device).manual_seed(_SEED)
+            omega = torch.randn(n, k - order.numel(), generator=g, device=u.device, dtype=dtype)
+            parts.append(frozen @ omega)
+        found = _iterate(weight, torch.cat(parts, dim=1), rank)
+        if found is not None:
+            return _finish(weight, found)
+    return _exact(weight, rank)
+
+
+def reorthonormalized(u: Tensor, s: Tensor, vh: Tensor) -> tuple[Tensor, Tensor, Tensor] | None:
+    """The SVD of ``u diag(s) vh`` in its own factors (Cholesky of the r x r Gram matrices of u
+    and vh, SVD of the r x r core: about 2 (m + n) r^2 multiply-adds), or None if the factors
+    lost their rank. The product is unchanged up to rounding."""
+    dtype = working_dtype(u.dtype)
+    u, s, vh = (t.to(dtype) for t in (u, s, vh))
+    try:
+        lu = torch.linalg.cholesky((u.t() @ u).to(F64))
+        lv = torch.linalg.cholesky((vh @ vh.t()).to(F64))
+    except RuntimeError:  # torch.linalg.LinAlgError
+        return None
+    core = (lu.t() * s.to(F64)) @ lv  # Q_u^T T Q_v with Q_u = U Lu^-T, Q_v^T = Lv^-1 Vh
+    x, sigma, yt = torch.linalg.svd(core)
+    eye = torch.eye(core.shape[0], dtype=F64, device=core.device)
+    left = torch.linalg.solve_triangular(lu.t(), x, upper=True)  # Lu^-T X
+    right = yt @ torch.linalg.solve_triangular(lv, eye, upper=False)  # Y^T Lv^-1
+    new_u, new_vh = canonical_signs(u @ left.to(dtype), right.to(dtype) @ vh)
+    return new_u, sigma.to(dtype), new_vh
