@@ -1,29 +1,31 @@
 """Training-step time and memory of a rank-modulated U-Net against the plain one, same run.
 
-    python benchmarks/rank_step.py --preset cpu                 # 2-core CPU, a few minutes
-    python benchmarks/rank_step.py --preset paper --device cuda # the paper's size, on a GPU
-    python benchmarks/rank_step.py --preset cpu --check-cost-model
+    python benchmarks/rank_step.py --preset unet-256                 # 2-core CPU, minutes
+    python benchmarks/rank_step.py --preset unet-512 --device cuda   # the paper's size, on a GPU
+    python benchmarks/rank_step.py --preset unet-32 --check-paths    # every path of every layer
 
-One process, one U-Net (drift_policy's ConditionalUnet1D), one batch, Adam everywhere. Every
-configuration is its own copy of the same initial network:
+One process, one U-Net (drift_policy's ConditionalUnet1D; the presets are named by its first
+width: ``unet-32`` is (32, 64, 128), ``unet-512`` the paper's (512, 1024, 2048)), one batch, Adam
+everywhere. Every configuration is its own copy of the same initial network:
 
 - ``plain``: the network as built;
 - ``floor (issue)``: plain, with every Conv1d weight's requires_grad off (biases trainable);
 - ``floor (ours)``: modulated at full rank with every modulated weight frozen (our layer adds a
   trainable bias outside a frozen convolution, which PyTorch's CPU convolution does not);
-- ``r_max``, ``r_max/2``, ``r_max/4``, ``r_max/8``, ``r_max/32``: modulated at that rank, the
-  cost model choosing each layer's computation.
+- ``r_max``, ``r_max/2``, ``r_max/4``, ``r_max/8``, ``r_max/32``: modulated at that rank, each
+  layer on the path the multiply-add rule picks (``drift_policy.modulation.paths``).
 
-A training step is zero_grad, forward, MSE loss, backward, Adam step. Steps are interleaved
-``plain, A, plain, B, plain, ...`` in rounds, and each configuration's ratio in a round is its
-time over the mean of the plain steps right before and after it; the table quotes the median
-over rounds (and the spread: the 25th-75th percentile). On a CPU with one thread the clock is
-the thread's CPU time (the wall-clock ratio is printed beside it), elsewhere wall-clock time.
-``plain (a second copy)`` is an A/A control that shows the measurement's noise. Memory is
-tensor accounting (exact, the same on any device): gradients plus optimizer state, and the
-activations saved for backward; on CUDA also ``torch.cuda.max_memory_allocated`` over a
-step. The cost model's prediction is the measured plain step plus, for each modulated layer,
-the model's estimate for its chosen path minus its estimate for the plain layer.
+A training step is zero_grad, forward, MSE loss, backward, Adam step (the whole step the DAgger
+loop runs, with the policy's encoder and the EMA, is ``benchmarks/policy_step.py``). Rounds
+interleave ``plain, A, plain, B, ...`` (``bench_timing.py``); the table quotes the median ratio
+over rounds and its 25-75% spread. ``plain (a second copy)`` is an A/A control that shows the
+measurement's noise. Memory is tensor accounting (exact, the same on any device): gradients
+plus optimizer state, and the activations saved for backward; on CUDA also
+``torch.cuda.max_memory_allocated`` over a step.
+
+``--check-paths`` times, for every distinct layer shape and rank, a forward and backward pass of
+the plain layer and of each compute path in isolation, and reports how much the rule's choice
+loses against the measured-fastest path.
 """
 
 from __future__ import annotations
@@ -31,9 +33,7 @@ from __future__ import annotations
 import argparse
 import copy
 import dataclasses
-import os
-import platform
-import statistics
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -43,29 +43,36 @@ from torch import nn
 
 import drift_policy as dp
 from drift_policy.diffusion.unet import ConditionalUnet1D
-from drift_policy.modulation.cost_model import default_cost_model
-from drift_policy.modulation.paths import PATHS
+from drift_policy.modulation import paths
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import bench_timing as bt
 
 ACTION_DIM = 10  # the MVS look-at action space
 COND_DIM = 2 * ACTION_DIM  # two frames of proprioception
+# Named by the first width, so they cannot be confused with examples/dagger.py's presets.
 PRESETS = {
-    "cpu": {"down_dims": (256, 512, 1024), "batch": 64, "horizon": 16},
-    "paper": {"down_dims": (512, 1024, 2048), "batch": 256, "horizon": 16},
-    "tiny": {"down_dims": (32, 64, 128), "batch": 8, "horizon": 16},  # for tests
+    "unet-16": {"down_dims": (16, 32, 64), "batch": 8, "horizon": 16},  # for tests
+    "unet-32": {"down_dims": (32, 64, 128), "batch": 64, "horizon": 16},
+    "unet-64": {"down_dims": (64, 128, 256), "batch": 64, "horizon": 16},
+    "unet-128": {"down_dims": (128, 256, 512), "batch": 64, "horizon": 16},
+    "unet-256": {"down_dims": (256, 512, 1024), "batch": 64, "horizon": 16},
+    "unet-512": {"down_dims": (512, 1024, 2048), "batch": 256, "horizon": 16},
 }
 RANK_DIVISORS = (1, 2, 4, 8, 32)
 
 
 @dataclasses.dataclass
 class Args:
-    preset: str = "cpu"
+    preset: str = "unet-256"
     device: str = "cpu"
     rounds: int = 9
     warmup: int = 1
     threads: int = 1
+    batch: int | None = None  # None: the preset's
     inference: bool = True
-    check_cost_model: bool = False
-    cost_model_only: bool = False
+    check_paths: bool = False
+    paths_only: bool = False
     markdown: str | None = None
     seed: int = 0
 
@@ -76,11 +83,6 @@ class Config:
     model: nn.Module
     optimizer: torch.optim.Optimizer
     rank: int | None = None
-
-
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
 
 
 def build_configs(base: nn.Module, device: torch.device) -> tuple[Config, list[Config], int]:
@@ -125,18 +127,7 @@ def make_batch(preset: dict, device: torch.device, seed: int) -> tuple[torch.Ten
     return tuple(t.to(device) for t in (sample, timestep, cond, target))
 
 
-def _timed(run: Callable[[], None], device: torch.device) -> tuple[float, float]:
-    """(wall-clock seconds, CPU seconds of this thread) of one call."""
-    _sync(device)
-    wall, cpu = time.perf_counter(), time.thread_time()
-    run()
-    _sync(device)
-    return time.perf_counter() - wall, time.thread_time() - cpu
-
-
-def train_step(
-    config: Config, batch: tuple[torch.Tensor, ...], device: torch.device
-) -> tuple[float, float]:
+def train_step(config: Config, batch: tuple[torch.Tensor, ...], device: torch.device) -> bt.Timing:
     sample, timestep, cond, target = batch
 
     def step() -> None:
@@ -145,67 +136,19 @@ def train_step(
         loss.backward()
         config.optimizer.step()
 
-    elapsed = _timed(step, device)
+    elapsed = bt.timed(step, device)
     config.optimizer.zero_grad(set_to_none=True)  # free the gradients between timed steps
     return elapsed
 
 
-def forward_step(
-    model: nn.Module, batch: tuple[torch.Tensor, ...], device: torch.device
-) -> tuple[float, float]:
+def forward_step(model: nn.Module, batch: tuple[torch.Tensor, ...], device: torch.device):
     sample, timestep, cond, _ = batch
 
     def forward() -> None:
         with torch.no_grad():
             model(sample, timestep, cond)
 
-    return _timed(forward, device)
-
-
-def _stats(values: list[float]) -> dict[str, float]:
-    q = statistics.quantiles(values, n=4) if len(values) > 1 else [values[0]] * 3
-    return {"ratio": statistics.median(values), "q25": q[0], "q75": q[2]}
-
-
-def interleaved(
-    plain: Callable[[], tuple[float, float]],
-    variants: dict[str, Callable[[], tuple[float, float]]],
-    rounds: int,
-    clock: int,
-) -> dict[str, dict[str, float]]:
-    """``plain, A, plain, B, ..., plain`` per round; each variant's ratio is its time over the
-    mean of the plain steps right before and after it. ``clock`` 0 reads wall-clock time, 1
-    this thread's CPU time; the other clock's median ratio is kept as ``ratio_other``, and
-    ``best_ratio`` is the ratio of the fastest runs."""
-    ratios: dict[str, list[tuple[float, float]]] = {k: [] for k in variants}
-    times: dict[str, list[tuple[float, float]]] = {k: [] for k in variants}
-    plain_times: list[tuple[float, float]] = []
-    for _ in range(rounds):
-        before = plain()
-        plain_times.append(before)
-        for name, run in variants.items():
-            t = run()
-            after = plain()
-            plain_times.append(after)
-            ratios[name].append(tuple(t[c] / (0.5 * (before[c] + after[c])) for c in (0, 1)))
-            times[name].append(t)
-            before = after
-    other = 1 - clock
-    best_plain = min(t[clock] for t in plain_times)
-    out = {
-        "plain": {
-            "median_s": statistics.median(t[clock] for t in plain_times),
-            "ratio": 1.0, "q25": 1.0, "q75": 1.0, "ratio_other": 1.0, "best_ratio": 1.0,
-        }
-    }  # fmt: skip
-    for name in variants:
-        out[name] = {
-            "median_s": statistics.median(t[clock] for t in times[name]),
-            **_stats([r[clock] for r in ratios[name]]),
-            "ratio_other": statistics.median(r[other] for r in ratios[name]),
-            "best_ratio": min(t[clock] for t in times[name]) / best_plain,
-        }
-    return out
+    return bt.timed(forward, device)
 
 
 def tensor_accounting(config: Config, batch: tuple[torch.Tensor, ...]) -> dict[str, int]:
@@ -273,65 +216,25 @@ def layer_inputs(
     return seen
 
 
-def predicted_delta(
-    model: nn.Module, inputs: dict, device: torch.device, frozen: bool = False
-) -> float:
-    """Sum over modulated layers of the cost model's (chosen path - plain layer) estimate."""
-    cost = default_cost_model(device.type)
-    delta = 0.0
-    for name, layer in dp.modulated_layers(model):
-        shape, needs_dx = inputs[name]
-        plain = cost.estimate(layer.spec, layer.max_rank, shape, "dense", needs_dx)
-        if frozen:
-            path = "frozen"
-        elif layer.is_dense:
-            path = "dense"
-        else:
-            dummy = torch.empty(shape, device=device).requires_grad_(needs_dx)
-            path = layer.choose_path(dummy)
-        delta += cost.estimate(layer.spec, layer.current_rank, shape, path, needs_dx) - plain
-    return delta
-
-
-def _time_interleaved(
-    runs: dict[str, Callable[[], None]], device: torch.device, rounds: int
-) -> dict[str, float]:
-    """Median seconds of each callable, timed round-robin so that drift hits all alike."""
-    for run in runs.values():
-        run()
-    times: dict[str, list[float]] = {k: [] for k in runs}
-    for _ in range(rounds):
-        for name, run in runs.items():
-            _sync(device)
-            start = time.perf_counter()
-            run()
-            _sync(device)
-            times[name].append(time.perf_counter() - start)
-    return {k: statistics.median(v) for k, v in times.items()}
-
-
-def check_cost_model(
-    base: nn.Module, batch, device: torch.device, top: int, rounds: int = 7
-) -> list[str]:
-    """Time every path of every distinct layer shape in isolation against the cost model."""
-    cost = default_cost_model(device.type)
+def check_paths(base: nn.Module, batch, device: torch.device, top: int, rounds: int = 7):
+    """Time every path of every distinct layer shape in isolation against the rule's choice."""
     model = dp.modulate(copy.deepcopy(base).to(device))
     inputs = layer_inputs(model, batch)
-    cols = ("plain", *PATHS)
+    cols = ("plain", *paths.PATHS)
     lines = [
-        f"| layer | matrix | input | r | measured ms: {' / '.join(cols)} | predicted ms "
-        "| chosen | fastest |",
-        "|---|---|---|---|---|---|---|---|",
+        f"| layer (count) | matrix | input | r | ms: {' / '.join(cols)} | rule | fastest |",
+        "|---|---|---|---|---|---|---|",
     ]
-    agree = total = 0
-    lost = 0.0
-    done = set()
+    counts: dict = {}
+    first: dict = {}
     for name, layer in dp.modulated_layers(model):
-        shape, needs_dx = inputs[name]
-        key = (layer.spec, shape, needs_dx)
-        if key in done:
-            continue
-        done.add(key)
+        key = (layer.spec, *inputs[name])
+        counts[key] = counts.get(key, 0) + 1
+        first.setdefault(key, (name, layer))
+    agree = total = 0
+    lost = best_total = rule_total = plain_total = 0.0
+    for (spec, shape, needs_dx), (name, layer) in first.items():
+        count = counts[(spec, shape, needs_dx)]
         x = torch.randn(shape, device=device, requires_grad=needs_dx)
         plain_layer = layer.to_plain()
         dy = torch.randn_like(plain_layer(x))
@@ -339,12 +242,8 @@ def check_cost_model(
             rank = top // div
             if rank >= layer.max_rank:
                 continue
-            allowed = ["reference"]
-            if layer.spec.factorisable:
-                allowed += ["split", "merged"] + (
-                    ["split_gemm"] if layer.spec.kind == "conv1d" else []
-                )
-            modules = {"plain": plain_layer}
+            allowed = list(paths.training_costs(spec, rank, shape, needs_dx))
+            modules: dict[str, nn.Module] = {"plain": plain_layer}
             for path in allowed:
                 trial = copy.deepcopy(layer)
                 trial.set_rank(rank)
@@ -354,35 +253,34 @@ def check_cost_model(
             def run(module: nn.Module, x=x, dy=dy) -> Callable[[], None]:
                 def once() -> None:
                     x.grad = None
+                    for p in module.parameters():
+                        p.grad = None
                     module(x).backward(dy)
 
                 return once
 
-            measured = _time_interleaved({k: run(v) for k, v in modules.items()}, device, rounds)
-            probe = copy.deepcopy(layer)
-            probe.set_rank(rank)
-            chosen = probe.choose_path(x)
+            measured = bt.round_robin({k: run(v) for k, v in modules.items()}, device, rounds)
+            chosen = paths.choose(spec, rank, shape, needs_dx)
             fastest = min(allowed, key=lambda p: measured[p])
-            predicted = {
-                "plain": cost.estimate(layer.spec, layer.max_rank, shape, "dense", needs_dx)
-            }
-            for path in allowed:
-                predicted[path] = cost.estimate(layer.spec, rank, shape, path, needs_dx)
-            total += 1
-            agree += chosen == fastest
-            lost += measured[chosen] - measured[fastest]
-            fmt = " / ".join(f"{measured[c] * 1e3:.1f}" if c in measured else "-" for c in cols)
-            pfmt = " / ".join(f"{predicted[c] * 1e3:.1f}" if c in predicted else "-" for c in cols)
-            m, n = layer.matrix_shape
+            total += count
+            agree += count * (chosen == fastest)
+            lost += count * (measured[chosen] - measured[fastest])
+            rule_total += count * measured[chosen]
+            best_total += count * measured[fastest]
+            plain_total += count * measured["plain"]
+            fmt = " / ".join(f"{measured[c] * 1e3:.2f}" if c in measured else "-" for c in cols)
+            m, n = spec.matrix_shape
             lines.append(
-                f"| {name} | {m}x{n} | {shape} | {rank} | {fmt} | {pfmt} | {chosen} | {fastest} |"
+                f"| {name} ({count}) | {m}x{n} | {shape} | {rank} | {fmt} | {chosen} | {fastest} |"
             )
-    lines.append("")
-    lines.append(
-        f"cost model picked the measured-fastest path in {agree} of {total} layer-rank cases; "
-        f"its other picks cost {lost * 1e3:.1f} ms more in total (per step, summed over the "
-        "distinct layer shapes above)"
-    )
+    lines += [
+        "",
+        f"the rule picked the measured-fastest path in {agree} of {total} layer-rank cases "
+        f"(layers counted as often as they occur); its other picks cost {lost * 1e3:.1f} ms in "
+        f"total, {lost / max(rule_total, 1e-12):.1%} of the factored layers' time on its picks "
+        f"(all ranks above summed: rule {rule_total * 1e3:.1f} ms, fastest "
+        f"{best_total * 1e3:.1f} ms, plain layers {plain_total * 1e3:.1f} ms)",
+    ]
     return lines
 
 
@@ -393,37 +291,32 @@ def main(args: Args) -> dict:
     device = torch.device(args.device)
     if device.type == "cpu":
         torch.set_num_threads(args.threads)
-    preset = PRESETS[args.preset]
+    preset = dict(PRESETS[args.preset])
+    if args.batch is not None:
+        preset["batch"] = args.batch
     torch.manual_seed(args.seed)
     base = ConditionalUnet1D(ACTION_DIM, COND_DIM, preset["down_dims"])
     batch = make_batch(preset, device, args.seed)
-    if args.cost_model_only:
+    if args.paths_only:
         top = dp.max_rank(dp.modulate(copy.deepcopy(base)))
-        text = "\n".join(check_cost_model(base, batch, device, top))
+        text = "\n".join(check_paths(base, batch, device, top))
         print(text)
         return {"text": text}
     plain, configs, top = build_configs(base, device)
     for config in [plain, *configs]:
         for _ in range(args.warmup):
             train_step(config, batch, device)
-    clock = 1 if device.type == "cpu" and torch.get_num_threads() == 1 else 0
-    timing = interleaved(
+    clock = bt.clock_for(device)
+    timing = bt.interleaved(
         lambda: train_step(plain, batch, device),
         {c.name: (lambda c=c: train_step(c, batch, device)) for c in configs},
         args.rounds,
         clock,
     )
     memory = {c.name: tensor_accounting(c, batch) for c in [plain, *configs]}
-    inputs = layer_inputs(configs[-1].model, batch)
-    t_plain = timing["plain"]["median_s"]
-    predicted = {"plain": 1.0, "plain (a second copy)": 1.0, "floor (issue)": None}
-    for c in configs[2:]:
-        frozen = c.name == "floor (ours)"
-        predicted[c.name] = 1.0 + predicted_delta(c.model, inputs, device, frozen) / t_plain
     results = {
         "timing": timing,
         "memory": memory,
-        "predicted": predicted,
         "r_max": top,
         "clock": "thread CPU time" if clock else "wall clock",
     }
@@ -434,7 +327,7 @@ def main(args: Args) -> dict:
         for model in (plain.model, low.model, full.model, demod):
             model.eval()
             forward_step(model, batch, device)
-        results["inference"] = interleaved(
+        results["inference"] = bt.interleaved(
             lambda: forward_step(plain.model, batch, device),
             {
                 f"modulated {full.name}": lambda: forward_step(full.model, batch, device),
@@ -444,15 +337,14 @@ def main(args: Args) -> dict:
             args.rounds,
             clock,
         )
-    lines = report(args, results, device)
-    if args.check_cost_model:
-        lines += ["", "### Cost model against isolated layer timings", ""]
-        lines += check_cost_model(base, batch, device, top)
-    load = " / ".join(f"{v:.2f}" for v in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
+    lines = report(args, preset, results, device)
+    if args.check_paths:
+        lines += ["", "### Compute paths against isolated layer timings", ""]
+        lines += check_paths(base, batch, device, top)
     lines += [
         "",
         f"benchmark wall time {time.perf_counter() - started:.0f} s; "
-        f"load average at the end (1 / 5 / 15 min): {load}",
+        f"load average at the end (1 / 5 / 15 min): {bt.load_average()}",
     ]
     text = "\n".join(lines)
     print(text)
@@ -462,61 +354,33 @@ def main(args: Args) -> dict:
     return results
 
 
-def _cpu_name() -> str:
-    """The CPU model and logical core count (Linux /proc/cpuinfo), else the platform's name."""
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return platform.processor() or platform.machine()
-    names = [
-        line.split(":", 1)[1].strip() for line in text.splitlines() if line.startswith("model name")
-    ]
-    if not names:
-        return platform.processor() or platform.machine()
-    return f"{names[0]}, {len(names)} logical cores"
-
-
-def spread(t: dict[str, float]) -> str:
-    return f"{t['q25']:.2f}-{t['q75']:.2f}"
-
-
-def report(args: Args, results: dict, device: torch.device) -> list[str]:
-    preset = PRESETS[args.preset]
-    timing, memory, predicted = results["timing"], results["memory"], results["predicted"]
+def report(args: Args, preset: dict, results: dict, device: torch.device) -> list[str]:
+    timing, memory = results["timing"], results["memory"]
     plain_mem = memory["plain"]
     threads = torch.get_num_threads() if device.type == "cpu" else "n/a"
-    machine = _cpu_name()
-    if device.type == "cuda":
-        machine = torch.cuda.get_device_name(device)
+    cuda = device.type == "cuda"
     lines = [
         f"## rank_step: preset {args.preset} (down_dims {preset['down_dims']}, "
         f"batch {preset['batch']}, horizon {preset['horizon']}), r_max = {results['r_max']}",
         "",
-        f"device {device.type} ({machine}), torch {torch.__version__}, {threads} thread(s), "
-        f"{args.rounds} rounds, timed by {results['clock']}; plain step "
+        f"device {device.type} ({bt.machine(device)}), torch {torch.__version__}, {threads} "
+        f"thread(s), {args.rounds} rounds, timed by {results['clock']}; plain step "
         f"{timing['plain']['median_s'] * 1e3:.0f} ms (median)",
         "",
         "| configuration | step ms | ratio to plain (median) | 25-75% | other clock | "
-        "best / best | predicted | trainable | optimizer-state numbers | grad+Adam memory | "
-        "saved activations |" + (" CUDA step peak |" if device.type == "cuda" else ""),
-        "|---|---|---|---|---|---|---|---|---|---|---|" + ("---|" if device.type == "cuda" else ""),
+        "best / best | trainable | optimizer-state numbers | grad+Adam memory | "
+        "saved activations |" + (" CUDA step peak |" if cuda else ""),
+        "|---|---|---|---|---|---|---|---|---|---|" + ("---|" if cuda else ""),
     ]
     for name, t in timing.items():
         mem = memory[name]
-        pred = predicted.get(name)
-        state_numbers = mem["optimizer_state_numbers"]
         lines.append(
-            f"| {name} | {t['median_s'] * 1e3:.0f} | {t['ratio']:.3f} | {spread(t)} | "
-            f"{t['ratio_other']:.3f} | {t['best_ratio']:.3f} | "
-            f"{'-' if pred is None else f'{pred:.3f}'} | {mem['trainable']:,} | "
-            f"{state_numbers:,} | "
+            f"| {name} | {t['median_s'] * 1e3:.0f} | {t['ratio']:.3f} | {bt.spread(t)} | "
+            f"{t['ratio_other']:.3f} | {t['best_ratio']:.3f} | {mem['trainable']:,} | "
+            f"{mem['optimizer_state_numbers']:,} | "
             f"{mem['grad_state_bytes'] / plain_mem['grad_state_bytes']:.3f} | "
             f"{mem['activation_bytes'] / plain_mem['activation_bytes']:.3f} |"
-            + (
-                f" {mem['cuda_peak_bytes'] / plain_mem['cuda_peak_bytes']:.3f} |"
-                if device.type == "cuda"
-                else ""
-            )
+            + (f" {mem['cuda_peak_bytes'] / plain_mem['cuda_peak_bytes']:.3f} |" if cuda else "")
         )
     if "inference" in results:
         lines += [
@@ -527,26 +391,30 @@ def report(args: Args, results: dict, device: torch.device) -> list[str]:
         ]
         for name, t in results["inference"].items():
             lines.append(
-                f"| {name} | {t['median_s'] * 1e3:.1f} | {t['ratio']:.3f} | {spread(t)} | "
+                f"| {name} | {t['median_s'] * 1e3:.1f} | {t['ratio']:.3f} | {bt.spread(t)} | "
                 f"{t['ratio_other']:.3f} | {t['best_ratio']:.3f} |"
             )
     return lines
 
 
 def parse(argv: list[str] | None = None) -> Args:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--preset", default="cpu", choices=sorted(PRESETS))
-    parser.add_argument("--device", default="cpu")
-    parser.add_argument("--rounds", type=int, default=Args.rounds)
-    parser.add_argument("--warmup", type=int, default=Args.warmup)
-    parser.add_argument("--threads", type=int, default=Args.threads)
-    parser.add_argument("--no-inference", dest="inference", action="store_false")
-    parser.add_argument("--check-cost-model", action="store_true")
-    parser.add_argument(
-        "--cost-model-only", action="store_true", help="only the per-layer cost-model check"
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
+    parser.add_argument("--preset", default=Args.preset, choices=sorted(PRESETS))
+    parser.add_argument("--device", default=Args.device)
+    parser.add_argument("--rounds", type=int, default=Args.rounds, help="interleaved rounds")
+    parser.add_argument("--warmup", type=int, default=Args.warmup, help="untimed steps first")
+    parser.add_argument("--threads", type=int, default=Args.threads, help="torch CPU threads")
+    parser.add_argument("--batch", type=int, default=None, help="override the preset's batch")
+    parser.add_argument("--no-inference", dest="inference", action="store_false",
+                        help="skip the forward-only table")  # fmt: skip
+    parser.add_argument("--check-paths", action="store_true",
+                        help="also time every path of every layer shape")  # fmt: skip
+    parser.add_argument("--paths-only", action="store_true", help="only the per-layer check")
     parser.add_argument("--markdown", default=None, help="also write the tables to this file")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=Args.seed)
     return Args(**vars(parser.parse_args(argv)))
 
 

@@ -1,7 +1,7 @@
 """DRIFT rank modulation: SVD-split layers (:mod:`.layer`), how they are split (:mod:`.split`),
 how they compute (:mod:`.paths`), and the model-level API (:mod:`.modulate`)."""
 
-from drift_policy.modulation.layer import RankModulated
+from drift_policy.modulation.layer import PATH_CHOICES, RankModulated
 from drift_policy.modulation.modulate import (
     demodulate,
     max_rank,
@@ -15,6 +15,7 @@ from drift_policy.modulation.modulate import (
 )
 
 __all__ = [
+    "PATH_CHOICES",
     "RankModulated",
     "demodulate",
     "max_rank",

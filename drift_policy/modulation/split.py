@@ -1,30 +1,33 @@
 """Splitting a weight matrix W (m x n) into its top-r singular triplets and the frozen rest.
 
-Three routes, all ending in an exact residual (``W_frozen = W - U diag(s) Vh``, so the layer's
-function is preserved up to float rounding whatever the accuracy of the triplets):
+Every route ends in an exact residual, ``W_frozen = W - U diag(s) Vh``, so the layer's function
+is preserved up to float rounding whatever the accuracy of the triplets. What the accuracy
+decides is how much of W's top spectral energy becomes trainable; the goal is at least 0.999 of
+the exact top-r energy ``sum(sigma_i^2, i <= r)``.
 
-- :func:`split_dense`, from a dense weight (the first split, or a plain checkpoint): a
-  randomized range finder with one power iteration when the rank is small against the matrix,
-  else the eigendecomposition of the smaller Gram matrix. The routes are chosen by counting
-  multiply-adds. The range finder's test matrix comes from a fixed seed, so nothing depends on
-  (or consumes) the global random state.
-- :func:`resplit_down`, a rank decrease (or a re-split at the same rank) of a factored layer:
-  the previous factors are an excellent start. The top triplets of the trainable part
-  ``T = U diag(s) Vh`` come from its own small SVD (Cholesky of the r x r Gram matrices of U and
-  Vh, SVD of the r x r core), costing about 2 (m + n) r^2 multiply-adds instead of several
-  passes over W; the directions dropped from T join the frozen part, ``W_frozen + T_dropped``.
-  The frozen part keeps the directions it held; the new split is the top-r of T, which is the
-  top-r of W as long as the frozen part's directions stay below the kept ones (what it was
-  built to hold); the tests and ``benchmarks/set_rank.py`` compare the kept energy against an
-  exact SVD of W.
-- :func:`resplit_up`, a rank increase below full rank: the old trainable subspace plus the top
-  directions of the frozen part (range finder on W_frozen), then an exact Rayleigh-Ritz step.
+- :func:`split_dense` (the first split, or a plain checkpoint) and :func:`resplit` (a rank
+  change of a factored layer, up or down) run a subspace iteration with k = max(2r, r + 32)
+  columns and a Rayleigh-Ritz step after every power step, until one more step raises the kept
+  energy by less than 5e-5 of it (at most 8 steps). The first split starts from a Gaussian range
+  finder ``W Omega``; a rank change starts from the previous trainable directions, those with
+  the largest ``s`` first, completed by range-finder directions of the frozen part (training
+  can lift a frozen direction above a trainable one, which a start from the old factors alone
+  would miss: measured, it kept only 0.94-0.99 of the energy on randomly initialised U-Nets
+  after a few hundred Adam steps). Cost: two products with W per step, ``2 m n k``.
+- When the subspace would be more than half of the smaller side (high ranks), or the
+  iteration does not converge, the split is exact: the eigendecomposition of the smaller Gram
+  matrix (``min(m, n)^2 max(m, n)`` multiply-adds and an eigendecomposition of that size, the
+  dominant cost at the paper's size), or a full SVD when a division by small singular values
+  would lose accuracy.
+- :func:`reorthonormalized` (the appendix's re-orthonormalisation) takes the SVD of
+  ``U diag(s) Vh`` in its own factors: Cholesky of the r x r Gram matrices, SVD of the core.
 
-Large products run in the weight's dtype (float16/bfloat16 in float32); the small r x r
-problems run in float64. Every result has a canonical sign (the largest entry of each left
-singular vector is positive): two layers with the same weight split into the same factors,
-whatever the route and whatever sign a decomposition returned, which makes re-splits
-deterministic and keeps data-parallel replicas in step.
+Large products run in the weight's dtype (float16/bfloat16 in float32); the small k x k
+problems run in float64. The range finder's Gaussian matrix comes from a fixed seed on a local
+generator, so nothing depends on (or consumes) the global random state. Every result has a
+canonical sign (the largest entry of each left singular vector is positive): two layers with
+the same weight split into the same factors whatever sign a decomposition returned, which makes
+re-splits deterministic and keeps data-parallel replicas in step.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""benchmarks/rank_step.py runs end to end and its accounting is exact (tiny preset)."""
+"""The drift_policy benchmarks run end to end; their accounting is exact (tiny sizes)."""
 
 from __future__ import annotations
 
@@ -11,31 +11,27 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _load():
-    spec = importlib.util.spec_from_file_location("rank_step", ROOT / "benchmarks" / "rank_step.py")
+def _load(name: str):
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
-    sys.modules["rank_step"] = module  # dataclasses look their module up
+    sys.modules[name] = module  # dataclasses look their module up
     spec.loader.exec_module(module)
     return module
 
 
 @pytest.mark.slow
-def test_rank_step_tiny_preset_accounting(tmp_path):
-    bench = _load()
+def test_rank_step_accounting(tmp_path):
+    bench = _load("rank_step")
     out = tmp_path / "table.md"
-    res = bench.main(bench.Args(preset="tiny", rounds=1, warmup=0, markdown=str(out)))
-    memory, timing, predicted = res["memory"], res["timing"], res["predicted"]
-    assert res["r_max"] == 128
+    res = bench.main(bench.Args(preset="unet-16", rounds=1, warmup=0, markdown=str(out)))
+    memory, timing = res["memory"], res["timing"]
+    assert res["r_max"] == 64
     assert set(timing) == {"plain", "plain (a second copy)", "floor (issue)", "floor (ours)"} | {
-        f"{label} = {128 // d}"
-        for label, d in (
-            ("r_max", 1),
-            ("r_max/2", 2),
-            ("r_max/4", 4),
-            ("r_max/8", 8),
-            ("r_max/32", 32),
-        )
-    }
+        f"{label} = {64 // d}"
+        for label, d in (("r_max", 1), ("r_max/2", 2), ("r_max/4", 4), ("r_max/8", 8),
+                         ("r_max/32", 32))
+    }  # fmt: skip
     plain = memory["plain"]
     for name, mem in memory.items():
         # Adam keeps two moments per trainable number; the gradients are one more.
@@ -43,19 +39,55 @@ def test_rank_step_tiny_preset_accounting(tmp_path):
         assert mem["gradient_numbers"] == mem["trainable"], name
         assert mem["grad_state_bytes"] == 4 * 3 * mem["trainable"], name
         assert timing[name]["ratio"] > 0
-    assert memory["r_max = 128"]["trainable"] == plain["trainable"]
+    assert memory["r_max = 64"]["trainable"] == plain["trainable"]
     assert memory["floor (issue)"]["trainable"] == memory["floor (ours)"]["trainable"]
     assert (
-        memory["r_max/8 = 16"]["trainable"]
-        < memory["r_max/2 = 64"]["trainable"]
+        memory["r_max/8 = 8"]["trainable"] < memory["r_max/2 = 32"]["trainable"]
         < plain["trainable"]
-    )
-    assert predicted["r_max = 128"] == pytest.approx(1.0)
-    assert predicted["floor (ours)"] < 1.0
-    assert "| r_max/8 = 16 |" in out.read_text()
+    )  # fmt: skip
+    assert "| r_max/8 = 8 |" in out.read_text()
     assert set(res["inference"]) == {
-        "plain",
-        "modulated r_max = 128",
-        "modulated r_max/8 = 16",
-        "demodulated (from r_max/8)",
-    }
+        "plain", "modulated r_max = 64", "modulated r_max/8 = 8", "demodulated (from r_max/8)"
+    }  # fmt: skip
+
+
+def test_check_paths_compares_the_rule_with_the_fastest_path():
+    bench = _load("rank_step")
+    res = bench.main(bench.Args(preset="unet-16", paths_only=True))
+    text = res["text"]
+    assert "the rule picked the measured-fastest path in" in text
+    rows = [line for line in text.splitlines() if line.startswith("| ") and "(" in line]
+    assert len(rows) >= 10
+    assert all(line.split("|")[-3].strip() in ("reference", "recompose", "split") for line in rows)
+
+
+def test_policy_step_goals_and_inference(tmp_path):
+    bench = _load("policy_step")
+    res = bench.main(
+        bench.Args(preset=("unet-16",), rounds=1, divisors=(1, 8), markdown=str(tmp_path / "t"))
+    )
+    result = res["unet-16"]
+    assert result["r_max"] == 64
+    assert set(result["timing"]) == {"plain", "plain (a second copy)", "r = 64", "r = 8"}
+    assert set(result["inference_1"]) == {
+        "plain", "EMA of modulated r = 8", "EMA of modulated r = 64",
+        "modulated policy itself, r = 8",
+    }  # fmt: skip
+    assert "| r = 8 | r_max/8 |" in (tmp_path / "t").read_text()
+
+
+def test_set_rank_benchmark_keeps_the_energy():
+    bench = _load("set_rank")
+    res = bench.main(
+        bench.Args(preset="unet-32", ranks=(128, 64, 20, 8), threads=1, energy=True,
+                   epoch_share=False)
+    )  # fmt: skip
+    assert len(res["times"]) == 3 and all(t > 0 for t in res["times"])
+    assert res["energies"] and min(res["energies"]) >= 0.999
+    assert bench.schedule_ranks(2048)[0] == 2048 and bench.schedule_ranks(2048)[-1] == 256
+
+
+@pytest.mark.slow
+def test_gpu_check_runs_on_the_cpu():
+    bench = _load("gpu_check")
+    assert bench.main(["--device", "cpu", "--rounds", "1"]) == 0

@@ -1,0 +1,370 @@
+"""The whole training step the DAgger loop runs, rank-modulated against plain, same run.
+
+    python benchmarks/policy_step.py --preset unet-32 unet-64      # minutes
+    python benchmarks/policy_step.py --preset unet-256 --rounds 7
+    python benchmarks/policy_step.py --preset unet-32 --adam       # Adam implementations
+    python benchmarks/policy_step.py --preset unet-32 --profile 64 # op tables of two steps
+
+A step is what ``DaggerRunner`` times as training: ``zero_grad``, ``DiffusionPolicy.compute_loss``
+(observation encoder, DDPM noising, the U-Net), ``backward``, the optimizer step and the EMA
+update, on the reference policy with the MVS state observations (``agent_pos`` 10, relative
+actions, ``environment_state`` 16), batch 64. Every configuration is its own copy of the same
+initial policy with its own optimizer and EMA:
+
+- ``plain``: the policy as built; ``plain (a second copy)`` is an A/A control;
+- ``r = ...``: ``drift_policy.modulate(policy.noise_net, rank=r)``.
+
+Rounds interleave ``plain, A, plain, B, ...`` (see ``bench_timing.py``); one torch thread by
+default, timed by the thread's CPU time. Inference is ``predict_action`` of the EMA policy (what
+the loop acts and evaluates with) for one observation (a rollout) and ten (an evaluation
+wave), and of the modulated policy itself. The goals are issue 13's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import dataclasses
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+
+import drift_policy as dp
+from drift_policy.diffusion import EMA, DiffusionPolicy, PolicyConfig
+from drift_policy.modulation import PATH_CHOICES, set_compute_path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import bench_timing as bt
+
+ACTION_DIM, STATE_DIM = 10, 16
+
+
+@dataclasses.dataclass(frozen=True)
+class Size:
+    """A U-Net size, named by its first width so it cannot be confused with the DAgger
+    example's presets (``examples/dagger.py --preset cpu`` is ``unet-32``, ``cpu-large`` is
+    ``unet-128``, ``paper`` is ``unet-256``)."""
+
+    down_dims: tuple[int, ...]
+    step_embed: int = 256
+
+
+PRESETS = {
+    "unet-16": Size((16, 32, 64), 16),  # for tests
+    "unet-32": Size((32, 64, 128), 128),
+    "unet-64": Size((64, 128, 256)),
+    "unet-128": Size((128, 256, 512)),
+    "unet-256": Size((256, 512, 1024)),
+    "unet-512": Size((512, 1024, 2048)),
+}
+#: Issue 13's goals: (rank divisor of r_max, highest ratio allowed).
+GOALS: dict[str, dict[int, float]] = {
+    "unet-32": {1: 1.02, 2: 1.02, 4: 1.02, 8: 1.02},
+    "unet-64": {1: 1.02, 2: 1.02, 4: 1.02, 8: 1.02},
+    "unet-128": {1: 1.02, 8: 0.78},
+    "unet-256": {1: 1.02, 8: 0.65},
+}
+DEFAULT_DIVISORS = (1, 2, 4, 8)
+ADAM = {"for-loop": {"foreach": False}, "foreach": {"foreach": True}, "fused": {"fused": True}}
+
+
+@dataclasses.dataclass
+class Args:
+    preset: tuple[str, ...] = ("unet-32",)
+    batch: int = 64
+    rounds: int = 9
+    threads: int = 1
+    adam_impl: str = "fused"
+    divisors: tuple[int, ...] = DEFAULT_DIVISORS
+    inference: bool = True
+    adam: bool = False
+    profile: int | None = None
+    path: str = "auto"
+    markdown: str | None = None
+    seed: int = 0
+    device: str = "cpu"
+
+
+@dataclasses.dataclass
+class Config:
+    name: str
+    policy: DiffusionPolicy
+    optimizer: torch.optim.Optimizer
+    ema: EMA
+    rank: int | None = None
+
+
+def make_policy(size: Size, seed: int, device: torch.device) -> DiffusionPolicy:
+    torch.manual_seed(seed)
+    config = PolicyConfig(
+        action_dim=ACTION_DIM,
+        obs_shapes={"agent_pos": (ACTION_DIM,), "environment_state": (STATE_DIM,)},
+        down_dims=size.down_dims,
+        diffusion_step_embed_dim=size.step_embed,
+        action_reference="agent_pos",
+        relative_action_dims=tuple(range(ACTION_DIM - 1)),
+        hidden_state_dims={"agent_pos": (ACTION_DIM - 1,)},
+    )
+    policy = DiffusionPolicy(config)
+    g = torch.Generator().manual_seed(seed)
+    obs = {
+        "agent_pos": torch.rand(512, 2, ACTION_DIM, generator=g) * 2 - 1,
+        "environment_state": torch.rand(512, 2, STATE_DIM, generator=g) * 2 - 1,
+    }
+    action = obs["agent_pos"][:, -1:] + 0.1 * torch.randn(512, 16, ACTION_DIM, generator=g)
+    policy.fit_normalizer({"obs": obs, "action": action})
+    return policy.to(device)
+
+
+def make_batch(batch: int, seed: int, device: torch.device) -> dict:
+    g = torch.Generator().manual_seed(seed + 1)
+    obs = {
+        "agent_pos": torch.rand(batch, 2, ACTION_DIM, generator=g) * 2 - 1,
+        "environment_state": torch.rand(batch, 2, STATE_DIM, generator=g) * 2 - 1,
+    }
+    action = obs["agent_pos"][:, -1:] + 0.1 * torch.randn(batch, 16, ACTION_DIM, generator=g)
+    return {"obs": {k: v.to(device) for k, v in obs.items()}, "action": action.to(device)}
+
+
+def build(
+    base: DiffusionPolicy,
+    rank: int | None,
+    adam: str,
+    name: str,
+    device: torch.device,
+    path: str = "auto",
+) -> Config:
+    policy = copy.deepcopy(base)
+    if rank is not None:
+        dp.modulate(policy.noise_net, rank=rank)
+        set_compute_path(policy.noise_net, path)
+    optimizer = torch.optim.Adam(policy.parameters(), lr=1e-4, **ADAM[adam])
+    return Config(name, policy, optimizer, EMA(policy), rank)
+
+
+def step_fn(config: Config, batch: dict, device: torch.device) -> Callable[[], bt.Timing]:
+    generator = torch.Generator(device=device).manual_seed(0)
+
+    def step() -> None:
+        config.optimizer.zero_grad(set_to_none=True)
+        loss = config.policy.compute_loss(batch, generator=generator)
+        loss.backward()
+        config.optimizer.step()
+        config.ema.update(config.policy)
+
+    return lambda: bt.timed(step, device)
+
+
+def act_fn(policy: torch.nn.Module, obs: dict, device: torch.device) -> Callable[[], bt.Timing]:
+    generator = torch.Generator(device=device).manual_seed(0)
+
+    def act() -> None:
+        with torch.no_grad():
+            policy.predict_action(obs, generator=generator)
+
+    return lambda: bt.timed(act, device)
+
+
+def ranks_of(base: DiffusionPolicy, divisors: tuple[int, ...]) -> tuple[int, list[int]]:
+    top = dp.max_rank(dp.modulate(copy.deepcopy(base.noise_net)))
+    return top, sorted({max(1, top // d) for d in divisors}, reverse=True)
+
+
+def run_preset(name: str, args: Args, device: torch.device) -> tuple[list[str], dict]:
+    size = PRESETS[name]
+    base = make_policy(size, args.seed, device)
+    batch = make_batch(args.batch, args.seed, device)
+    top, ranks = ranks_of(base, args.divisors)
+    plain = build(base, None, args.adam_impl, "plain", device)
+    configs = [build(base, None, args.adam_impl, "plain (a second copy)", device)]
+    configs += [build(base, r, args.adam_impl, f"r = {r}", device, args.path) for r in ranks]
+    steps = {c.name: step_fn(c, batch, device) for c in [plain, *configs]}
+    for run in steps.values():  # warm-up: allocator, oneDNN primitives
+        run()
+        run()
+    clock = bt.clock_for(device)
+    timing = bt.interleaved(steps["plain"], {c.name: steps[c.name] for c in configs},
+                            args.rounds, clock)  # fmt: skip
+    goals = GOALS.get(name, {})
+    lines = [
+        f"### policy_step: {name}, U-Net {size.down_dims}, batch {args.batch}, r_max = {top}",
+        "",
+        f"plain step {timing['plain']['median_s'] * 1e3:.1f} ms (median); Adam "
+        f"{args.adam_impl}; {args.rounds} rounds"
+        + ("" if args.path == "auto" else f"; every factored layer forced to {args.path!r}"),
+        "",
+        "| configuration | rank | step ms | ratio to plain (median) | 25-75% | other clock | "
+        "best / best | goal |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    results: dict = {"r_max": top, "timing": timing, "goals": {}}
+    for config in [plain, *configs]:
+        t = timing[config.name]
+        divisor = None if config.rank is None else next(
+            (d for d in goals if max(1, top // d) == config.rank), None
+        )  # fmt: skip
+        goal = "" if divisor is None else f"<= {goals[divisor]:.2f}: " + (
+            "met"
+            if t["ratio"] <= goals[divisor]
+            else f"missed by {t['ratio'] - goals[divisor]:.3f}"
+        )  # fmt: skip
+        if divisor is not None:
+            results["goals"][config.rank] = (goals[divisor], t["ratio"])
+        label = "-" if config.rank is None else (
+            "r_max" if config.rank == top else f"r_max/{top // config.rank}"
+        )  # fmt: skip
+        lines.append(
+            f"| {config.name} | {label} | {t['median_s'] * 1e3:.1f} | {t['ratio']:.3f} | "
+            f"{bt.spread(t)} | {t['ratio_other']:.3f} | {t['best_ratio']:.3f} | {goal} |"
+        )
+    if args.inference:
+        low = min(configs[1:], key=lambda c: abs(c.rank - top // 8))
+        for count in (1, 10):
+            obs = {k: v[:count] for k, v in batch["obs"].items()}
+            acts = {
+                f"EMA of modulated r = {low.rank}": act_fn(low.ema.averaged, obs, device),
+                f"EMA of modulated r = {top}": act_fn(configs[1].ema.averaged, obs, device),
+                f"modulated policy itself, r = {low.rank}": act_fn(low.policy, obs, device),
+            }
+            reference = act_fn(plain.ema.averaged, obs, device)
+            for run in [reference, *acts.values()]:
+                run()
+            inference = bt.interleaved(reference, acts, args.rounds, clock)
+            results[f"inference_{count}"] = inference
+            lines += [
+                "",
+                f"| predict_action, {count} observation(s) | ms | ratio to the plain EMA "
+                "policy | 25-75% | other clock |",
+                "|---|---|---|---|---|",
+            ]
+            for key, t in inference.items():
+                label = "plain EMA policy" if key == "plain" else key
+                lines.append(
+                    f"| {label} | {t['median_s'] * 1e3:.2f} | {t['ratio']:.3f} | "
+                    f"{bt.spread(t)} | {t['ratio_other']:.3f} |"
+                )
+    return lines, results
+
+
+def adam_comparison(name: str, args: Args, device: torch.device) -> list[str]:
+    """Every Adam implementation for plain and for modulated (r_max/8) training, all timed
+    against the plain for-loop Adam."""
+    size = PRESETS[name]
+    base = make_policy(size, args.seed, device)
+    batch = make_batch(args.batch, args.seed, device)
+    top, _ = ranks_of(base, ())
+    low = max(1, top // 8)
+    reference = build(base, None, "for-loop", "plain, for-loop", device)
+    configs = [build(base, None, impl, f"plain, {impl}", device) for impl in ("foreach", "fused")]
+    configs += [build(base, low, impl, f"r = {low}, {impl}", device) for impl in ADAM]
+    steps = {c.name: step_fn(c, batch, device) for c in [reference, *configs]}
+    for run in steps.values():
+        run()
+        run()
+    timing = bt.interleaved(steps[reference.name], {c.name: steps[c.name] for c in configs},
+                            args.rounds, bt.clock_for(device))  # fmt: skip
+    lines = [
+        f"### Adam implementations: {name}, batch {args.batch}, r_max/8 = {low}",
+        "",
+        "| configuration | step ms | ratio to plain for-loop Adam (median) | 25-75% |",
+        "|---|---|---|---|",
+    ]
+    for key, t in timing.items():
+        label = reference.name if key == "plain" else key
+        lines.append(f"| {label} | {t['median_s'] * 1e3:.1f} | {t['ratio']:.3f} | {bt.spread(t)} |")
+    return lines
+
+
+def profile_tables(name: str, rank: int, args: Args, device: torch.device) -> list[str]:
+    """torch.profiler op tables (self CPU time) of one plain and one modulated step."""
+    from torch.profiler import ProfilerActivity, profile
+
+    size = PRESETS[name]
+    base = make_policy(size, args.seed, device)
+    batch = make_batch(args.batch, args.seed, device)
+    lines = []
+    for config in (
+        build(base, None, args.adam_impl, "plain", device),
+        build(base, rank, args.adam_impl, f"r = {rank}", device, args.path),
+    ):
+        run = step_fn(config, batch, device)
+        for _ in range(3):
+            run()
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            for _ in range(3):
+                run()
+        table = prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=22)
+        lines += [f"### Profile: {name}, {config.name} (3 steps)", "", "```", table, "```", ""]
+    return lines
+
+
+def main(args: Args) -> dict:
+    started = time.perf_counter()
+    device = torch.device(args.device)
+    if device.type == "cpu":
+        torch.set_num_threads(args.threads)
+    for name in args.preset:
+        if name not in PRESETS:
+            raise SystemExit(f"unknown preset {name!r}; choose from {sorted(PRESETS)}")
+    threads = torch.get_num_threads() if device.type == "cpu" else "n/a"
+    lines = [
+        f"## policy_step on {bt.machine(device)}, torch {torch.__version__}, {threads} thread(s),"
+        f" timed by {'thread CPU time' if bt.clock_for(device) else 'wall clock'}; "
+        f"load average at the start {bt.load_average()}",
+        "",
+    ]
+    results: dict = {}
+    for name in args.preset:
+        if args.profile is not None:
+            lines += profile_tables(name, args.profile, args, device)
+            continue
+        if args.adam:
+            lines += [*adam_comparison(name, args, device), ""]
+            continue
+        table, results[name] = run_preset(name, args, device)
+        lines += [*table, ""]
+    lines.append(
+        f"benchmark wall time {time.perf_counter() - started:.0f} s; load average at the end "
+        f"(1 / 5 / 15 min): {bt.load_average()}"
+    )
+    text = "\n".join(lines)
+    print(text, flush=True)
+    if args.markdown:
+        Path(args.markdown).write_text(text + "\n")
+    results["text"] = text
+    return results
+
+
+def parse(argv: list[str] | None = None) -> Args:
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    parser.add_argument("--preset", nargs="+", default=list(Args.preset), choices=sorted(PRESETS))
+    parser.add_argument("--batch", type=int, default=Args.batch, help="training batch size")
+    parser.add_argument("--rounds", type=int, default=Args.rounds, help="interleaved rounds")
+    parser.add_argument("--threads", type=int, default=Args.threads, help="torch CPU threads")
+    parser.add_argument("--adam-impl", choices=sorted(ADAM), default=Args.adam_impl,
+                        help="Adam implementation of every configuration")  # fmt: skip
+    parser.add_argument("--divisors", type=int, nargs="+", default=list(Args.divisors),
+                        help="ranks r_max / d to time")  # fmt: skip
+    parser.add_argument("--no-inference", dest="inference", action="store_false",
+                        help="skip the predict_action tables")  # fmt: skip
+    parser.add_argument("--adam", action="store_true",
+                        help="compare the Adam implementations instead")  # fmt: skip
+    parser.add_argument("--profile", type=int, default=None, metavar="RANK",
+                        help="print op tables of a plain and a rank-RANK step instead")  # fmt: skip
+    parser.add_argument("--path", choices=PATH_CHOICES, default=Args.path,
+                        help="force every factored layer to one compute path")  # fmt: skip
+    parser.add_argument("--markdown", default=None, help="also write the tables to this file")
+    parser.add_argument("--seed", type=int, default=Args.seed)
+    parser.add_argument("--device", default=Args.device)
+    ns = parser.parse_args(argv)
+    return Args(**{**vars(ns), "preset": tuple(ns.preset), "divisors": tuple(ns.divisors)})
+
+
+if __name__ == "__main__":
+    main(parse())
