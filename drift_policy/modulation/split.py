@@ -9,11 +9,14 @@ the exact top-r energy ``sum(sigma_i^2, i <= r)``.
   change of a factored layer, up or down) run a subspace iteration with k = max(2r, r + 32)
   columns and a Rayleigh-Ritz step after every power step, until one more step raises the kept
   energy by less than 5e-5 of it (at most 8 steps). The first split starts from a Gaussian range
-  finder ``W Omega``; a rank change starts from the previous trainable directions, those with
-  the largest ``s`` first, completed by range-finder directions of the frozen part (training
-  can lift a frozen direction above a trainable one, which a start from the old factors alone
-  would miss: measured, it kept only 0.94-0.99 of the energy on randomly initialised U-Nets
-  after a few hundred Adam steps). Cost: two products with W per step, ``2 m n k``.
+  finder ``W Omega``; a rank change starts from the previous trainable directions (those with
+  the largest ``s`` first), completed by range-finder directions of the frozen part when the
+  new rank needs more directions than the old factors have. Training moves the top subspace
+  away from the old factors (it can lift a frozen direction above a trainable one): measured on
+  randomly initialised U-Nets after 50-200 Adam steps, the old factors with one power step kept
+  only 0.94-0.99 of the exact top-r energy, a split of the trainable part alone 0.99-0.996;
+  iterating until the energy settles keeps more than 0.9999. Each step costs two products with
+  W, ``2 m n k`` multiply-adds.
 - When the subspace would be more than half of the smaller side (high ranks), or the
   iteration does not converge, the split is exact: the eigendecomposition of the smaller Gram
   matrix (``min(m, n)^2 max(m, n)`` multiply-adds and an eigendecomposition of that size, the

@@ -183,30 +183,29 @@ def test_rank_change_keeps_the_top_energy_and_the_function(start, rank):
     assert worst >= 0.999, worst
 
 
-def test_canonical_signs_make_resplits_independent_of_the_factor_signs():
-    """Two replicas with the same weights but triplets of opposite signs (what another
-    decomposition or device may return) re-split into the same factors: what keeps
-    data-parallel processes in step."""
-    model, _ = _trained_unet(32, steps=5, dims=(32, 64, 128))
-    twin = copy.deepcopy(model)
-    flips = 0
-    for _, layer in dp.modulated_layers(twin):
-        if not layer.is_dense:
-            sign = torch.ones(layer.current_rank)
-            sign[::2] = -1.0
-            with torch.no_grad():
-                layer.u.mul_(sign)
-                layer.vh.mul_(sign.unsqueeze(1))
-            flips += 1
-    assert flips >= 10
-    for rank in (24, 40, 8):
-        dp.set_rank(model, rank)
-        dp.set_rank(twin, rank)
-        for (name, a), (_, b) in zip(
-            dp.modulated_layers(model), dp.modulated_layers(twin), strict=True
-        ):
-            for key in ("u", "s", "vh") if not a.is_dense else ("weight",):
-                assert rel_err(getattr(b, key), getattr(a, key)) < 1e-4, (rank, name, key)
+def test_canonical_signs_make_every_route_give_the_same_factors():
+    """The same weight split by different routes (subspace iteration from a range finder,
+    from earlier factors at another rank, the exact Gram route, a full SVD) gives the same
+    factors, not the same up to a sign per triplet: what makes a re-split a function of the
+    weight alone, so that replicas whose decompositions return other signs stay in step."""
+    torch.manual_seed(0)
+    m, n, rank = 200, 600, 10
+    q1, _ = torch.linalg.qr(torch.randn(m, m, dtype=torch.float64))
+    q2, _ = torch.linalg.qr(torch.randn(n, n, dtype=torch.float64))
+    w = (q1 * torch.logspace(0, -6, m, dtype=torch.float64)) @ q2[:, :m].t()
+    routes = {
+        "range finder": split.split_dense(w, rank),
+        "exact": split._exact(w, rank),
+        "from rank 40": split.resplit(*split.split_dense(w, 40), rank),
+        "from rank 4": split.resplit(*split.split_dense(w, 4), rank),
+    }
+    u, s, vh = torch.linalg.svd(w, full_matrices=False)
+    svd = split.canonical_signs(u[:, :rank], vh[:rank])
+    # One flipped triplet of ten is a relative error of 2 / sqrt(10) = 0.63; the iterative
+    # routes agree with the SVD to about 1e-5 on this slowly decaying spectrum.
+    for name, (u, s, vh, _) in routes.items():
+        assert rel_err(u, svd[0]) < 1e-3, name
+        assert rel_err(vh, svd[1]) < 1e-3, name
 
 
 def _best_rank(w, r):
