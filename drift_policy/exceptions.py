@@ -49,3 +49,8 @@ class PolicyInputError(DriftPolicyError, ValueError):
 class StaleWrapperError(DriftPolicyError, RuntimeError):
     """A DistributedDataParallel wrapper used after the trainable tensors it registered were
     replaced (a rank change, LoRA injection or merge); see :mod:`drift_policy.distributed`."""
+
+
+class DriftPolicyWarning(UserWarning):
+    """Something that works but is probably not what was meant (e.g. a rank change without
+    ``optimizer=`` while the model's tensors are trainable)."""
