@@ -199,11 +199,12 @@ def test_canonical_signs_make_every_route_give_the_same_factors():
         "from rank 40": split.resplit(*split.split_dense(w, 40), rank),
         "from rank 4": split.resplit(*split.split_dense(w, 4), rank),
     }
-    u, s, vh = torch.linalg.svd(w, full_matrices=False)
+    u, sigma, vh = torch.linalg.svd(w, full_matrices=False)
     svd = split.canonical_signs(u[:, :rank], vh[:rank])
     # One flipped triplet of ten is a relative error of 2 / sqrt(10) = 0.63; the iterative
     # routes agree with the SVD to about 1e-5 on this slowly decaying spectrum.
     for name, (u, s, vh, _) in routes.items():
+        assert rel_err(s, sigma[:rank]) < 1e-8, name
         assert rel_err(u, svd[0]) < 1e-3, name
         assert rel_err(vh, svd[1]) < 1e-3, name
 
