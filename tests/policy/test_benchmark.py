@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import re
 import sys
 from pathlib import Path
 
@@ -56,9 +57,12 @@ def test_check_paths_compares_the_rule_with_the_fastest_path():
     res = bench.main(bench.Args(preset="unet-16", paths_only=True))
     text = res["text"]
     assert "the rule picked the measured-fastest path in" in text
-    rows = [line for line in text.splitlines() if line.startswith("| ") and "(" in line]
+    rows = [line.split("|") for line in text.splitlines() if line.startswith("| ")]
+    rows = [cells for cells in rows if re.fullmatch(r"\d+x\d+", cells[2].strip())]  # layer rows
     assert len(rows) >= 10
-    assert all(line.split("|")[-3].strip() in ("reference", "recompose", "split") for line in rows)
+    for cells in rows:
+        assert cells[-3].strip() in ("reference", "recompose", "split"), cells  # the rule
+        assert cells[-2].strip() in ("reference", "recompose", "split"), cells  # the fastest
 
 
 def test_policy_step_goals_and_inference(tmp_path):
