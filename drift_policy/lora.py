@@ -180,11 +180,14 @@ def set_lora_rank(
     optimizer: torch.optim.Optimizer | None = None,
     generator: torch.Generator | None = None,
 ) -> list[Resplit]:
-    """Merge every adapter into its base and inject a fresh one at ``min(rank, maximum)``.
+    """Merge the adapter of every layer whose rank ``min(rank, its maximum)`` differs from its
+    current one into its base and inject a fresh one at that rank; a layer whose clipped rank
+    is unchanged keeps its adapter and optimizer state, as :func:`drift_policy.set_rank`
+    re-splits only the layers whose rank changes.
 
     The output is unchanged (the fresh ``up`` is zero). With ``optimizer`` the new adapters
     replace the old ones in their param groups with fresh (reset) state: a fresh adapter has
-    no gradient history.
+    no gradient history. Returns the re-injected layers.
     """
     found = _require(model, "set_lora_rank")
     value = check_rank(rank, "set_lora_rank")
@@ -193,6 +196,8 @@ def set_lora_rank(
         raise InvalidRankError(f"set_lora_rank: rank {value} is above the largest layer rank {top}")
     changes = []
     for name, layer in found:
+        if min(value, layer.max_rank) == layer.current_rank:
+            continue
         old = layer.trainable_tensors()
         old_rank = layer.current_rank
         layer.merge()
