@@ -3,9 +3,11 @@
     .venv/bin/python examples/plot_results.py runs/pick_place-state-cpu/* --out runs/plots
 
 Reads each run's ``metrics.jsonl`` (written by ``examples/dagger.py``) and groups the runs by
-*variant*: the algorithm and every setting that differs from its preset, as the run's
-``settings.json`` records it (the folder name without the seed, e.g.
-``drift-dagger-decay=linear``), so two variants are never averaged into one row; folders
+their full *variant*: task, observations and preset (the run group, ``pick_place-state-cpu``)
+and the algorithm with every setting that differs from its preset, as the run's
+``settings.json`` records them (the folder name without the seed, e.g.
+``drift-dagger-decay=linear``), so two variants are never averaged into one row. A row is
+named by its variant alone when all the runs share one group, else ``GROUP/VARIANT``; folders
 without ``settings.json`` (older runs) are grouped by algorithm. It draws, per variant (one
 thin line per run):
 
@@ -20,9 +22,10 @@ thin line per run):
 prints (and writes as ``comparison.md``) a table with one row per variant: final
 success rate, task duration (the paper's MSD) over all episodes (a failure counts at the
 step cap) and over successful ones, expert labels, cumulative training time and mean batch
-times, with the ratios of the label and time means to those of ``bc`` and ``hg-dagger`` when
-they are among the runs. Spread convention: ``+-`` is the sample standard deviation over the
-runs (seeds) of a variant; a variant with a single run shows its value alone.
+times, with the ratios of the label and time means to those of ``bc`` and ``hg-dagger`` of the
+same group when they are among the runs. Spread convention: ``+-`` is the sample standard
+deviation over the runs (seeds) of a variant; a variant with a single run shows its value
+alone.
 """
 
 from __future__ import annotations
@@ -56,11 +59,13 @@ def parse_args(argv: list[str] | None = None) -> Args:
 
 @dataclasses.dataclass
 class Run:
-    """One run folder's records and the variant it belongs to."""
+    """One run folder's records and the variant it belongs to: ``group`` is its task,
+    observations and preset (``pick_place-state-cpu``; None for older runs without them)."""
 
     path: Path
     variant: str
     records: list[dict[str, Any]]
+    group: str | None = None
 
 
 def load_run(run_dir: Path) -> Run:
@@ -71,21 +76,29 @@ def load_run(run_dir: Path) -> Run:
                 records.append(json.loads(line))
     if not records:
         raise ValueError(f"{run_dir}/metrics.jsonl holds no record")
-    settings = run_dir / "settings.json"
-    variant = json.loads(settings.read_text())["variant"] if settings.exists() else None
-    return Run(run_dir, variant or records[-1]["algo"], records)
+    path = run_dir / "settings.json"
+    settings = json.loads(path.read_text()) if path.exists() else {}
+    experiment = settings.get("experiment") or {}
+    group = None
+    if all(key in experiment for key in ("task", "obs", "preset")):
+        group = f"{experiment['task']}-{experiment['obs']}-{experiment['preset']}"
+    return Run(run_dir, settings.get("variant") or records[-1]["algo"], records, group)
+
+
+def _label(group: str | None, variant: str, groups: set[str | None]) -> str:
+    return variant if len(groups) == 1 or group is None else f"{group}/{variant}"
 
 
 def group_runs(run_dirs: list[str] | list[Path]) -> dict[str, list[Run]]:
-    """The runs among ``run_dirs`` (folders with a metrics.jsonl), by variant."""
-    groups: dict[str, list[Run]] = {}
-    for run_dir in run_dirs:
-        path = Path(run_dir)
-        if (path / "metrics.jsonl").is_file():
-            run = load_run(path)
-            groups.setdefault(run.variant, []).append(run)
-    if not groups:
+    """The runs among ``run_dirs`` (folders with a metrics.jsonl), by full variant (see the
+    module docstring for the row names)."""
+    runs = [load_run(Path(d)) for d in run_dirs if (Path(d) / "metrics.jsonl").is_file()]
+    if not runs:
         raise ValueError(f"no run folder with a metrics.jsonl among {list(run_dirs)}")
+    names = {run.group for run in runs}
+    groups: dict[str, list[Run]] = {}
+    for run in runs:
+        groups.setdefault(_label(run.group, run.variant, names), []).append(run)
     return dict(sorted(groups.items()))
 
 
@@ -133,17 +146,26 @@ def comparison_table(groups: dict[str, list[Run]]) -> str:
     import numpy as np
 
     figures = {variant: [final_figures(run) for run in runs] for variant, runs in groups.items()}
+    names = {runs[0].group for runs in groups.values()}
+
+    def base_of(variant: str, algo: str) -> str:
+        """The row of ``algo`` in the same group as ``variant``'s runs."""
+        return _label(groups[variant][0].group, algo, names)
 
     def mean(variant: str, key: str) -> float:
         return float(np.mean([f[key] for f in figures[variant] if f[key] is not None]))
 
-    def ratio(variant: str, key: str, base: str) -> list[str]:
-        return [f"{mean(variant, key) / mean(base, key):.3f}"] if base in figures else []
+    def ratio(variant: str, key: str, algo: str) -> list[str]:
+        if not any(base_of(v, algo) in figures for v in figures):
+            return []  # no such column
+        base = base_of(variant, algo)
+        return [f"{mean(variant, key) / mean(base, key):.3f}" if base in figures else "-"]
 
+    has = {algo: any(base_of(v, algo) in figures for v in figures) for algo in ("bc", "hg-dagger")}
     header = ["variant", "runs", "final success", "duration, all (steps)"]
     header += ["duration, successes (steps)", "expert labels", "online labels"]
-    header += ["labels / bc"] if "bc" in figures else []
-    header += ["CT (s)"] + (["CT / hg-dagger"] if "hg-dagger" in figures else [])
+    header += ["labels / bc"] if has["bc"] else []
+    header += ["CT (s)"] + (["CT / hg-dagger"] if has["hg-dagger"] else [])
     header += ["MBT offline (ms)", "MBT online (ms)", "MBT overall (ms)"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for variant, rows in figures.items():

@@ -105,3 +105,39 @@ def test_table_groups_by_full_variant_with_sample_std(tmp_path, capsys):
         "success_vs_labels.png", "batch_time.png", "loss.png", "rank.png", "comparison.md",
     }  # fmt: skip
     assert capsys.readouterr().out.count("| drift-dagger-decay=linear |") == 1
+
+
+def test_runs_of_two_tasks_or_presets_are_never_one_row(tmp_path):
+    plot = load_example("plot_results")
+
+    def folder(group: str, variant: str, ct: float) -> Path:
+        task, obs, preset = group.split("-")
+        path = _run_folder(tmp_path / group, f"{variant}-s0", variant, _records(
+            variant, [True, True], [100, 100], ct, 500))  # fmt: skip
+        settings = {"variant": variant, "experiment": {"task": task, "obs": obs, "preset": preset}}
+        (path / "settings.json").write_text(json.dumps(settings))
+        return path
+
+    folders = [
+        folder("pick_place-state-cpu", "drift-dagger", 10.0),
+        folder("microwave-state-cpu", "drift-dagger", 30.0),
+        folder("pick_place-state-smoke", "drift-dagger", 50.0),
+        folder("pick_place-state-cpu", "hg-dagger", 5.0),
+        folder("microwave-state-cpu", "hg-dagger", 20.0),
+    ]
+    groups = plot.group_runs(folders)
+    assert {k: len(v) for k, v in groups.items()} == {
+        "pick_place-state-cpu/drift-dagger": 1, "microwave-state-cpu/drift-dagger": 1,
+        "pick_place-state-smoke/drift-dagger": 1, "pick_place-state-cpu/hg-dagger": 1,
+        "microwave-state-cpu/hg-dagger": 1,
+    }  # fmt: skip
+    table = plot.comparison_table(groups)
+    header = table.splitlines()[0].strip("| ").split(" | ")
+    rows = {line.split(" | ")[0].strip("| "): line.split(" | ") for line in table.splitlines()[2:7]}
+    ratio = header.index("CT / hg-dagger")
+    # Each ratio is to hg-dagger of the same task and preset; none for the smoke preset.
+    assert rows["pick_place-state-cpu/drift-dagger"][ratio] == "2.000"
+    assert rows["microwave-state-cpu/drift-dagger"][ratio] == "1.500"
+    assert rows["pick_place-state-smoke/drift-dagger"][ratio] == "-"
+    # One group: rows are named by the variant alone.
+    assert set(plot.group_runs(folders[:1] + folders[3:4])) == {"drift-dagger", "hg-dagger"}

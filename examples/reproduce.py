@@ -1,0 +1,421 @@
+"""Regenerate one of the paper's tables: run (or resume) its sweep, then write the table.
+
+    .venv/bin/python examples/reproduce.py decay --preset cpu --seeds 3 --jobs 2
+    .venv/bin/python examples/reproduce.py benchmark --preset cpu --seeds 3 --jobs 2
+    .venv/bin/python examples/reproduce.py mbt --preset cpu-large --seeds 2 --jobs 2
+    .venv/bin/python examples/reproduce.py rmin --preset cpu --report-only
+
+Tables (``examples/paper_tables.py`` holds their rows and the paper's numbers): ``decay``
+(HG and D(RR) with the six decay functions), ``rmin`` (D(RR) with r_min = r_max/32, /16, /8,
+/4; HG as the reference of the ratios), ``benchmark`` (Expert, BC, HG, D(L), D(LR), D(RR) on
+pick and place and on microwave), ``mbt`` (HG, D(L), D(LR), D(RR)) and ``microwave-rmin``.
+
+What it does, top to bottom:
+
+1. The plan: every row times every seed (0 .. N-1) is one ``examples/dagger.py`` run with the
+   row's flags, in the folder dagger.py names for it (``OUT/TASK-state-PRESET/VARIANT-sSEED``),
+   so the tables share runs (the decay table's Sig. 0.5, the benchmark's D(RR) and the rmin
+   table's r_max/8 at the ``cpu`` preset are one run). An r_min fraction that comes to the
+   preset's own r_min is not passed, so that run is the preset's default one.
+2. Unless ``--report-only``: the demonstrations are collected once per task (into
+   ``OUT/demos``, as dagger.py caches them), then the runs that are not finished are run,
+   ``--jobs`` at a time, each in its own process pinned to its own core
+   (``os.sched_setaffinity``) with one torch thread; never more runs than this process may
+   use cores. A rerun of the same command skips finished runs and resumes unfinished ones
+   (dagger.py resumes from its last checkpoint). Each run's output goes to
+   ``RUN/reproduce.log``; how it ran (core, runs at a time, load average at start and end,
+   wall time, exit status) is appended to ``RUN/launches.jsonl`` and, once the run is
+   finished, copied into its ``summary.json`` as ``launches``. The benchmark's Expert row is
+   ``examples/expert_eval.py`` on the same evaluation seeds, computed once per task into
+   ``OUT/expert/`` (a job like the others).
+3. The table, as markdown in the paper's layout, our figures beside the paper's and the
+   ratios to HG: printed and written to ``OUT/tables/TABLE-PRESET.md``. A run that is not
+   finished is shown as missing (never dropped silently, never averaged with another
+   variant).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import json
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from fractions import Fraction
+from pathlib import Path
+from typing import Any, Literal
+
+import cli
+import collect_demos
+import dagger
+import expert_eval
+import paper_tables
+
+EXAMPLES = Path(__file__).resolve().parent
+TableName = Literal["decay", "rmin", "benchmark", "mbt", "microwave-rmin"]
+LAUNCHES = "launches.jsonl"
+LOG = "reproduce.log"
+
+
+@dataclasses.dataclass
+class Args:
+    table: TableName
+    """the table to regenerate: decay, rmin, benchmark, mbt or microwave-rmin"""
+    preset: str = "cpu"
+    """the examples/dagger.py preset of every run"""
+    seeds: int = 3
+    """training seeds per row: 0 .. N-1"""
+    jobs: int = 1
+    """runs at a time, each pinned to its own core (at most the cores this process may use)"""
+    task: dagger.Task | None = None
+    """run the table on this task only (none: the table's own: pick_place, microwave for
+    microwave-rmin, both for benchmark)"""
+    rows: str | None = None
+    """comma-separated row keys to run and show (none: every row), e.g. hg,linear"""
+    eval_split: dagger.Split = "test"
+    """evaluation seeds of the runs and the expert: test (reported) or validation (for
+    choices made while developing)"""
+    report_only: bool = False
+    """render the table from the runs that exist, without training anything"""
+    out: str = "runs"
+    """root folder of the runs (as examples/dagger.py --out), OUT/expert and OUT/tables"""
+
+
+def parse_args(argv: list[str] | None = None) -> Args:
+    args = cli.parse(Args, argv, __doc__.split("\n\n")[0], choices={"preset": list(dagger.PRESETS)})
+    if args.table not in paper_tables.TABLES:
+        raise SystemExit(f"reproduce.py: TABLE must be one of {list(paper_tables.TABLES)}, "
+                         f"got {args.table!r}")  # fmt: skip
+    return args
+
+
+# -- the plan ------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Job:
+    """One child process: a training run or the expert's evaluation."""
+
+    name: str
+    command: list[str]  # after the Python interpreter
+    folder: Path  # where its log and launch records go
+    result: Path  # summary.json (runs) or the expert's JSON file
+    is_done: Callable[[], bool]
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannedRun:
+    row: paper_tables.Row
+    task: str
+    seed: int
+    flags: list[str]  # examples/dagger.py's command line
+    folder: Path
+    settings: dagger.Preset
+
+    def is_done(self) -> bool:
+        """Finished: a summary of as many epochs and iterations as the settings ask."""
+        path = self.folder / "summary.json"
+        if not path.is_file():
+            return False
+        summary = json.loads(path.read_text())
+        return (
+            summary.get("offline_epochs") == self.settings.offline_epochs
+            and summary.get("online_iterations") == self.settings.online_iterations
+        )
+
+    def job(self) -> Job:
+        command = [str(EXAMPLES / "dagger.py"), *self.flags]
+        name = f"{self.row.label} s{self.seed} ({self.task})"
+        return Job(name, command, self.folder, self.folder / "summary.json", self.is_done)
+
+
+def _r_max(preset: str, task: str) -> int:
+    """The largest layer rank of the preset's network for the task (built on the meta
+    device, nothing allocated)."""
+    args = dagger.parse_args(["--preset", preset, "--task", task])
+    return int(dagger.show_config(args, dagger.resolve(args))["r_max"])
+
+
+def _row_flags(row: paper_tables.Row, preset: str, r_max: int) -> tuple[list[str], str]:
+    """The row's dagger.py flags for the preset, and its label: an r_min fraction that comes
+    to the preset's own r_min is left out (the run is the preset's default one)."""
+    flags, label = list(row.flags), row.label
+    if "--r-min" in flags:
+        at = flags.index("--r-min")
+        rank = dagger.resolve_rank(dagger.parse_rank(flags[at + 1]), r_max)
+        head, _, tail = label.partition(" (")
+        label = f"{head} = {rank}" + (f" ({tail}" if tail else "")
+        if rank == dagger.resolve_rank(dagger.PRESETS[preset].r_min, r_max):
+            del flags[at : at + 2]
+    return flags, label
+
+
+def selected_rows(args: Args, table: paper_tables.Table) -> list[paper_tables.Row]:
+    if args.rows is None:
+        return list(table.rows)
+    keys = [k.strip() for k in args.rows.split(",") if k.strip()]
+    return [table.row(key) for key in keys]  # KeyError names the table's rows
+
+
+def tasks_of(args: Args, table: paper_tables.Table) -> list[str]:
+    return [args.task] if args.task is not None else list(table.tasks)
+
+
+def plan(args: Args, table: paper_tables.Table) -> dict[str, list[list[PlannedRun]]]:
+    """Per task, per row (expert rows excluded), the runs of each seed."""
+    planned: dict[str, list[list[PlannedRun]]] = {}
+    for task in tasks_of(args, table):
+        r_max = _r_max(args.preset, task)
+        rows = []
+        for row in selected_rows(args, table):
+            if row.expert:
+                continue
+            flags, label = _row_flags(row, args.preset, r_max)
+            row_runs = []
+            for seed in range(args.seeds):
+                command = [*flags, "--preset", args.preset, "--task", task, "--seed", str(seed)]
+                command += ["--eval-split", args.eval_split, "--out", args.out]
+                command += ["--threads", "1", "--videos", "0", "--no-progress"]
+                run_args = dagger.parse_args(command)
+                folder = dagger.run_folder(run_args)
+                settings = dagger.resolve(run_args).settings
+                shown = dataclasses.replace(row, label=label)
+                row_runs.append(PlannedRun(shown, task, seed, command, folder, settings))
+            rows.append(row_runs)
+        planned[task] = rows
+    return planned
+
+
+def expert_job(args: Args, task: str) -> tuple[Job, Path]:
+    """The Expert row's evaluation for ``task`` at the preset's evaluation size."""
+    preset = dagger.PRESETS[args.preset]
+    expert_args = expert_eval.Args(
+        task=task,  # type: ignore[arg-type]
+        episodes=preset.eval_episodes,
+        split=args.eval_split,
+        max_episode_steps=preset.max_episode_steps,
+    )
+    steps = f"-max{preset.max_episode_steps}" if preset.max_episode_steps else ""
+    path = (
+        Path(args.out) / "expert" / f"{task}-{args.eval_split}-{preset.eval_episodes}{steps}.json"
+    )
+    command = [str(EXAMPLES / "expert_eval.py"), "--task", task, "--episodes"]
+    command += [str(preset.eval_episodes), "--split", args.eval_split, "--out", str(path)]
+    if preset.max_episode_steps is not None:
+        command += ["--max-episode-steps", str(preset.max_episode_steps)]
+    wanted = expert_eval.settings(dataclasses.replace(expert_args, out=str(path)))
+    job = Job(
+        f"Expert ({task})",
+        command,
+        path.parent / path.stem,
+        path,
+        lambda: expert_eval.cached(path, wanted) is not None,
+    )
+    return job, path
+
+
+# -- running the jobs ----------------------------------------------------------------------
+
+
+def usable_cores() -> list[int]:
+    return sorted(os.sched_getaffinity(0))
+
+
+def _now() -> str:
+    return datetime.datetime.now().astimezone().isoformat(timespec="seconds")
+
+
+def record_launch(job: Job, launch: dict[str, Any]) -> None:
+    """Append the launch to the job's ``launches.jsonl``; copy them all into its result
+    file when it exists (a finished run's summary, the expert's JSON)."""
+    job.folder.mkdir(parents=True, exist_ok=True)
+    with open(job.folder / LAUNCHES, "a") as f:
+        f.write(json.dumps(launch) + "\n")
+    if job.result.is_file():
+        result = json.loads(job.result.read_text())
+        with open(job.folder / LAUNCHES) as f:
+            result["launches"] = [json.loads(line) for line in f if line.strip()]
+        tmp = job.result.with_name(f".{job.result.name}.{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(result, indent=2) + "\n")
+        os.replace(tmp, job.result)
+
+
+class Running:
+    """A job's child process on its core."""
+
+    def __init__(self, job: Job, core: int, jobs: int) -> None:
+        self.job, self.core = job, core
+        job.folder.mkdir(parents=True, exist_ok=True)
+        self.log = open(job.folder / LOG, "a")  # noqa: SIM115 (closed in finish)
+        self.launch: dict[str, Any] = {
+            "core": core,
+            "jobs": jobs,
+            "started": _now(),
+            "loadavg_start": list(os.getloadavg()),
+            "command": [Path(sys.executable).name, *job.command],
+        }
+        self.log.write(f"\n=== {self.launch['started']} core {core}: {' '.join(job.command)}\n")
+        self.log.flush()
+        self.start = time.monotonic()
+        environment = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+        environment["PYTHONUNBUFFERED"] = "1"
+        self.process = subprocess.Popen(
+            [sys.executable, *job.command],
+            stdout=self.log,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            env=environment,
+            preexec_fn=lambda: os.sched_setaffinity(0, {core}),  # in the child, before exec
+        )
+
+    def finish(self, returncode: int) -> dict[str, Any]:
+        self.launch |= {
+            "ended": _now(),
+            "loadavg_end": list(os.getloadavg()),
+            "wall_s": round(time.monotonic() - self.start, 3),
+            "returncode": returncode,
+        }
+        self.log.write(f"=== {self.launch['ended']} exit {returncode}\n")
+        self.log.close()
+        record_launch(self.job, self.launch)
+        return self.launch
+
+
+def run_jobs(jobs: list[Job], count: int, say: Callable[[str], None] = print) -> list[Job]:
+    """Run ``jobs`` (those not done), ``count`` at a time, one core each; the failed ones."""
+    cores = usable_cores()
+    if not 1 <= count <= len(cores):
+        raise SystemExit(
+            f"--jobs must be between 1 and the {len(cores)} cores this process may use "
+            f"({cores}), got {count}: each run gets a core of its own"
+        )
+    pending = [job for job in jobs if not job.is_done()]
+    say(f"{len(jobs) - len(pending)} of {len(jobs)} jobs already finished; "
+        f"running {len(pending)}, {count} at a time on cores {cores[:count]}")  # fmt: skip
+    free, running, failed = list(cores[:count]), [], []
+    total = len(pending)
+    try:
+        while pending or running:
+            while pending and free:
+                job = pending.pop(0)
+                slot = Running(job, free.pop(0), count)
+                running.append(slot)
+                say(f"[{total - len(pending)}/{total}] core {slot.core}: {job.name} "
+                    f"(log {job.folder / LOG})")  # fmt: skip
+            time.sleep(0.5)
+            for slot in [s for s in running if s.process.poll() is not None]:
+                running.remove(slot)
+                free.append(slot.core)
+                launch = slot.finish(slot.process.returncode)
+                done = slot.job.is_done()
+                if not done:
+                    failed.append(slot.job)
+                say(f"{'finished' if done else 'FAILED'}: {slot.job.name} in "
+                    f"{launch['wall_s']:.0f} s (exit {launch['returncode']})")  # fmt: skip
+    finally:
+        for slot in running:  # interrupted: stop the children (they resume next time)
+            slot.process.terminate()
+            slot.finish(slot.process.wait())
+    return failed
+
+
+def collect_demonstrations(runs: list[PlannedRun]) -> None:
+    """Every demonstration dataset the runs need, collected once (as dagger.py would)."""
+    import drift_envs
+
+    seen = set()
+    for run in runs:
+        run_args = dagger.parse_args(run.flags)
+        experiment = dagger.resolve(run_args)
+        path = dagger.demos_path(run_args, experiment)
+        if path in seen:
+            continue
+        seen.add(path)
+        settings = experiment.settings
+        collect_demos.cached(
+            path,
+            drift_envs.TASKS[experiment.task],
+            dagger.env_kwargs(experiment),
+            settings.demos,
+            keep_failed=not settings.successful_demos_only,
+            max_attempts=dagger.demo_attempts(settings),
+            progress=False,
+        ).close()
+
+
+# -- the table -----------------------------------------------------------------------------
+
+
+def our_setup(preset_name: str, task: str) -> str:
+    p = dagger.PRESETS[preset_name]
+    r_max = _r_max(preset_name, task)
+    r_min = dagger.resolve_rank(p.r_min, r_max)
+    shown = f"r_max/{p.r_min.denominator} = {r_min}" if isinstance(p.r_min, Fraction) else r_min
+    return (
+        f"{p.demos} demonstrations, {p.offline_epochs} bootstrapping epochs, "
+        f"{p.online_iterations} online iterations x {p.online_epochs:g} passes, U-Net "
+        f"{p.down_dims} (r_max {r_max}), r_min {shown}, {p.decay} decay"
+        f"{f' tau {p.tau}' if p.decay in ('sigmoid', 'exponential') else ''}, batch "
+        f"{p.batch_size}, lr {p.lr:g}, {p.eval_episodes} evaluation episodes, state observations"
+    )
+
+
+def render(
+    args: Args, table: paper_tables.Table, planned: dict[str, list[list[PlannedRun]]]
+) -> str:
+    figures_by_task: dict[str, list[paper_tables.RowFigures]] = {}
+    for task, rows in planned.items():
+        figures = []
+        runs_of = {row_runs[0].row.key: row_runs for row_runs in rows}
+        for row in selected_rows(args, table):
+            if row.expert:
+                _, path = expert_job(args, task)
+                figures.append(paper_tables.RowFigures(row, (paper_tables.load_expert(path),)))
+                continue
+            row_runs = runs_of[row.key]
+            loaded = tuple(paper_tables.load_run(r.folder, r.seed) for r in row_runs)
+            figures.append(paper_tables.RowFigures(row_runs[0].row, loaded))
+        figures_by_task[task] = figures
+    setups = {our_setup(args.preset, task) for task in planned}
+    context = paper_tables.Context(args.preset, args.seeds, "; ".join(sorted(setups)))
+    return paper_tables.render(table, figures_by_task, context)
+
+
+def table_path(args: Args, table: paper_tables.Table) -> Path:
+    suffix = f"-{args.task}" if args.task is not None and (args.task,) != table.tasks else ""
+    split = "" if args.eval_split == "test" else f"-{args.eval_split}"
+    return Path(args.out) / "tables" / f"{table.name}-{args.preset}{suffix}{split}.md"
+
+
+def main(args: Args) -> str:
+    table = paper_tables.TABLES[args.table]
+    if args.seeds < 1:
+        raise SystemExit(f"--seeds must be >= 1, got {args.seeds}")
+    planned = plan(args, table)
+    failed: list[Job] = []
+    if not args.report_only:
+        runs = [run for rows in planned.values() for row_runs in rows for run in row_runs]
+        jobs = [run.job() for run in runs]
+        if any(row.expert for row in selected_rows(args, table)):
+            jobs += [expert_job(args, task)[0] for task in planned]
+        todo = [run for run in runs if not run.is_done()]
+        if todo:
+            collect_demonstrations(todo)
+        failed = run_jobs(jobs, args.jobs)
+    markdown = render(args, table, planned)
+    path = table_path(args, table)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(markdown)
+    print(markdown)
+    print(f"wrote {path}")
+    if failed:
+        names = ", ".join(f"{job.name} (log {job.folder / LOG})" for job in failed)
+        raise SystemExit(f"{len(failed)} job(s) did not finish: {names}")
+    return markdown
+
+
+if __name__ == "__main__":
+    main(parse_args())
