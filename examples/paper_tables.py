@@ -218,12 +218,13 @@ TABLES: dict[str, Table] = {t.name: t for t in (DECAY, RMIN, BENCHMARK, MBT, MIC
 class RunResult:
     """One run of a row (or the expert's evaluation): its files, read, or why it is absent.
 
-    ``status``: "done" (a summary), "incomplete" (started, no summary yet) or "missing".
+    ``status``: "done" (a summary), "incomplete" (started, no summary yet), "missing", or
+    "other experiment" (the folder holds a run of other settings, e.g. an older preset).
     """
 
     seed: int | None
     path: Path
-    status: Literal["done", "incomplete", "missing"]
+    status: Literal["done", "incomplete", "missing", "other experiment"]
     summary: dict[str, Any] | None = None
     successes: tuple[bool, ...] = ()  # the final evaluation's episodes
     durations: tuple[int, ...] = ()

@@ -114,11 +114,22 @@ class PlannedRun:
     flags: list[str]  # examples/dagger.py's command line
     folder: Path
     settings: dagger.Preset
+    experiment: dict[str, Any]  # as settings.json records it
+
+    def is_same_experiment(self) -> bool:
+        """The folder holds no run, or a run of this experiment (the device aside: a table
+        may be rendered on another machine than the one that ran it)."""
+        path = self.folder / dagger.SETTINGS
+        if not path.is_file():
+            return True
+        saved = dict(json.loads(path.read_text())["experiment"])
+        return {**saved, "device": None} == {**self.experiment, "device": None}
 
     def is_done(self) -> bool:
-        """Finished: a summary of as many epochs and iterations as the settings ask."""
+        """Finished: a summary of this experiment, of as many epochs and iterations as its
+        settings ask."""
         path = self.folder / "summary.json"
-        if not path.is_file():
+        if not path.is_file() or not self.is_same_experiment():
             return False
         summary = json.loads(path.read_text())
         return (
@@ -181,9 +192,14 @@ def plan(args: Args, table: paper_tables.Table) -> dict[str, list[list[PlannedRu
                 command += ["--threads", "1", "--videos", "0", "--no-progress"]
                 run_args = dagger.parse_args(command)
                 folder = dagger.run_folder(run_args)
-                settings = dagger.resolve(run_args).settings
+                experiment = dagger.resolve(run_args)
                 shown = dataclasses.replace(row, label=label)
-                row_runs.append(PlannedRun(shown, task, seed, command, folder, settings))
+                row_runs.append(
+                    PlannedRun(
+                        shown, task, seed, command, folder, experiment.settings,
+                        dagger.as_json(experiment),
+                    )
+                )  # fmt: skip
             rows.append(row_runs)
         planned[task] = rows
     return planned
@@ -363,6 +379,12 @@ def our_setup(preset_name: str, task: str) -> str:
     )
 
 
+def _load(run: PlannedRun) -> paper_tables.RunResult:
+    if not run.is_same_experiment():
+        return paper_tables.RunResult(run.seed, run.folder, "other experiment")
+    return paper_tables.load_run(run.folder, run.seed)
+
+
 def render(
     args: Args, table: paper_tables.Table, planned: dict[str, list[list[PlannedRun]]]
 ) -> str:
@@ -376,7 +398,7 @@ def render(
                 figures.append(paper_tables.RowFigures(row, (paper_tables.load_expert(path),)))
                 continue
             row_runs = runs_of[row.key]
-            loaded = tuple(paper_tables.load_run(r.folder, r.seed) for r in row_runs)
+            loaded = tuple(_load(run) for run in row_runs)
             figures.append(paper_tables.RowFigures(row_runs[0].row, loaded))
         figures_by_task[task] = figures
     setups = {our_setup(args.preset, task) for task in planned}

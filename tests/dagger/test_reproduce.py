@@ -158,14 +158,15 @@ def test_never_more_runs_than_cores(reproduce, tmp_path):
 # -- --report-only on a fake results tree ----------------------------------------------------
 
 
-def _fake_run(folder: Path, variant: str, sr: float, successes, durations, **figures) -> None:
-    """A finished run folder: settings, two metrics lines (the last with the final
-    evaluation) and a summary with the figures the tables read."""
+def _fake_run(
+    folder: Path, experiment: dict, sr: float, successes: list, durations: list, **figures
+) -> None:
+    """A finished run folder as dagger.py leaves it, as far as the tables read it: settings,
+    two metrics lines (the last with the final evaluation) and a summary."""
     folder.mkdir(parents=True)
-    experiment = {"task": "pick_place", "obs": "state", "preset": "smoke"}
-    (folder / "settings.json").write_text(
-        json.dumps({"variant": variant, "experiment": experiment})
-    )
+    variant = folder.name.rsplit("-s", 1)[0]
+    settings = {"variant": variant, "experiment": experiment}
+    (folder / "settings.json").write_text(json.dumps(settings))
     eval_seeds = [200_000 + k for k in range(len(successes))]
     log = MetricsLog(folder / "metrics.jsonl")
     log.append({"stage": "offline", "epoch": 1, "loss": 1.0})
@@ -180,54 +181,48 @@ def _fake_run(folder: Path, variant: str, sr: float, successes, durations, **fig
     (folder / "summary.json").write_text(json.dumps(summary))
 
 
+def _planned(reproduce, argv: list[str]) -> dict:
+    """``{(row key, seed): PlannedRun}`` of a command line, on pick and place."""
+    args = reproduce.parse_args(argv)
+    planned = reproduce.plan(args, reproduce.paper_tables.TABLES[args.table])
+    return {(r.row.key, r.seed): r for row in planned["pick_place"] for r in row}
+
+
 def _cells(markdown: str, label: str) -> list[str]:
     (line,) = [line for line in markdown.splitlines() if line.startswith(f"| {label} |")]
     return [cell.strip() for cell in line.strip("|").split("|")]
 
 
 def test_report_only_renders_the_decay_table_from_a_fake_tree(reproduce, tmp_path, capsys):
+    argv = ["decay", "--preset=smoke", "--seeds=2", "--rows=hg,linear,cosine", "--report-only"]
+    argv.append(f"--out={tmp_path}")
+    runs = _planned(reproduce, argv)
     group = tmp_path / "pick_place-state-smoke"
+    assert runs["linear", 1].folder == group / "drift-dagger-decay=linear-s1"
     T, F = True, False
-    _fake_run(
-        group / "hg-dagger-s0", "hg-dagger", 1.0, [T, T], [30, 40], off=0.100, on=0.050, all=0.080
-    )
-    _fake_run(
-        group / "hg-dagger-s1", "hg-dagger", 0.5, [T, F], [30, 48], off=0.120, on=0.070, all=0.100
-    )
-    _fake_run(
-        group / "drift-dagger-decay=linear-s0",
-        "drift-dagger-decay=linear",
-        0.5,
-        [T, F],
-        [30, 48],
-        off=0.090,
-        on=0.040,
-        all=0.060,
-    )
-    _fake_run(
-        group / "drift-dagger-decay=linear-s1",
-        "drift-dagger-decay=linear",
-        0.0,
-        [F, F],
-        [48, 48],
-        off=0.110,
-        on=0.040,
-        all=0.080,
-    )
-    # A cosine run that started but did not finish, and none for s1: both missing.
-    (group / "drift-dagger-decay=cosine-s0").mkdir()
-    MetricsLog(group / "drift-dagger-decay=cosine-s0" / "metrics.jsonl").append(
-        {"stage": "offline"}
-    )
-    # A run of another variant in the same group is never averaged in.
-    _fake_run(group / "drift-dagger-decay=linear-tau=0.1-s0", "drift-dagger-decay=linear-tau=0.1",
-              1.0, [T, T], [10, 10], off=9.0, on=9.0, all=9.0)  # fmt: skip
-    args = reproduce.parse_args(["decay", "--preset=smoke", "--seeds=2", "--rows=hg,linear,cosine",
-                                 "--report-only", f"--out={tmp_path}"])  # fmt: skip
-    markdown = reproduce.main(args)
+    for (key, seed), sr, successes, durations, off, on, overall in [
+        (("hg", 0), 1.0, [T, T], [30, 40], 0.100, 0.050, 0.080),
+        (("hg", 1), 0.5, [T, F], [30, 48], 0.120, 0.070, 0.100),
+        (("linear", 0), 0.5, [T, F], [30, 48], 0.090, 0.040, 0.060),
+        (("linear", 1), 0.0, [F, F], [48, 48], 0.110, 0.040, 0.080),
+    ]:
+        run = runs[key, seed]
+        _fake_run(run.folder, run.experiment, sr, successes, durations, off=off, on=on, all=overall)
+    # Cosine: s0 started but did not finish; s1's folder holds another experiment (an older
+    # preset): neither is averaged in.
+    cosine = runs["cosine", 0].folder
+    cosine.mkdir()
+    MetricsLog(cosine / "metrics.jsonl").append({"stage": "offline"})
+    other = {**runs["cosine", 1].experiment}
+    other["settings"] = {**other["settings"], "offline_epochs": 99}
+    _fake_run(runs["cosine", 1].folder, other, 1.0, [T, T], [10, 10], off=9.0, on=9.0, all=9.0)
+    # A run of another variant in the same group is in no row.
+    tau = group / "drift-dagger-decay=linear-tau=0.1-s0"
+    _fake_run(tau, runs["linear", 0].experiment, 1.0, [T, T], [10, 10], off=9.0, on=9.0, all=9.0)
+
+    markdown = reproduce.main(reproduce.parse_args(argv))
     assert (tmp_path / "tables" / "decay-smoke.md").read_text() == markdown
-    header = _cells(markdown, "Function")
-    assert header == [
+    assert _cells(markdown, "Function") == [
         "Function", "seeds", "SR", "SR (paper)",
         "MBT offline (ms)", "÷ HG", "paper: s (÷ HG)",
         "MBT online (ms)", "÷ HG", "paper: s (÷ HG)",
@@ -244,45 +239,35 @@ def test_report_only_renders_the_decay_table_from_a_fake_tree(reproduce, tmp_pat
         "40.0 ± 0.0", "0.67", "0.22 (0.81)", "70.0 ± 14.1", "0.78", "0.25 (0.93)",
     ]  # fmt: skip
     assert _cells(markdown, "Cosine") == [
-        "Cosine", "0/2 (s0 incomplete, s1 missing)", "missing", "1.0", "missing", "-",
+        "Cosine", "0/2 (s0 incomplete, s1 other experiment)", "missing", "1.0", "missing", "-",
         "0.26 (0.96)", "missing", "-", "0.22 (0.81)", "missing", "-", "0.25 (0.93)",
     ]  # fmt: skip
     assert "Evaluation: the test seeds 200000-200001 (2 episodes)" in markdown
     assert "sample standard deviation (ddof 1) over the seeds" in markdown
-    assert "Cosine: s0 incomplete, s1 missing" in markdown
-    assert "9000.0" not in markdown  # the tau=0.1 variant is not in any row
+    assert "Cosine: s0 incomplete, s1 other experiment" in markdown
+    assert "9000.0" not in markdown  # neither the tau=0.1 variant nor the other experiment
     assert markdown in capsys.readouterr().out
 
 
 def test_report_only_renders_the_benchmark_with_msd_both_ways_and_the_expert(reproduce, tmp_path):
-    group = tmp_path / "pick_place-state-smoke"
+    argv = ["benchmark", "--preset=smoke", "--seeds=2", "--task=pick_place"]
+    argv += ["--rows=expert,hg,d-rr,bc", "--report-only", f"--out={tmp_path}"]
+    runs = _planned(reproduce, argv)
     T, F = True, False
-    _fake_run(
-        group / "hg-dagger-s0", "hg-dagger", 2 / 3, [T, T, F], [100, 200, 500], nel=4000, ct=300.0
-    )
-    _fake_run(
-        group / "hg-dagger-s1", "hg-dagger", 2 / 3, [T, F, T], [300, 500, 100], nel=5000, ct=340.0
-    )
-    _fake_run(
-        group / "drift-dagger-s0",
-        "drift-dagger",
-        1.0,
-        [T, T, T],
-        [100, 100, 100],
-        nel=4000,
-        ct=280.0,
-    )
-    _fake_run(group / "drift-dagger-s1", "drift-dagger", 1.0, [T, T, T], [100, 100, 100],
-              nel=4000, ct=300.0)  # fmt: skip
+    for (key, seed), sr, successes, durations, nel, ct in [
+        (("hg", 0), 2 / 3, [T, T, F], [100, 200, 500], 4000, 300.0),
+        (("hg", 1), 2 / 3, [T, F, T], [300, 500, 100], 5000, 340.0),
+        (("d-rr", 0), 1.0, [T, T, T], [100, 100, 100], 4000, 280.0),
+        (("d-rr", 1), 1.0, [T, T, T], [100, 100, 100], 4000, 300.0),
+    ]:
+        run = runs[key, seed]
+        _fake_run(run.folder, run.experiment, sr, successes, durations, nel=nel, ct=ct)
     expert = tmp_path / "expert" / "pick_place-test-2-max48.json"
     expert.parent.mkdir()
     expert.write_text(json.dumps({"final_success_rate": 0.5, "eval_successes": [T, F],
                                   "eval_durations": [40, 48], "eval_seeds": [200_000, 200_001],
                                   "settings": {"split": "test"}}))  # fmt: skip
-    argv = ["benchmark", "--preset=smoke", "--seeds=2", "--task=pick_place"]
-    argv += ["--rows=expert,hg,d-rr,bc", "--report-only", f"--out={tmp_path}"]
-    args = reproduce.parse_args(argv)
-    markdown = reproduce.main(args)
+    markdown = reproduce.main(reproduce.parse_args(argv))
     assert (tmp_path / "tables" / "benchmark-smoke-pick_place.md").is_file()
     assert "### MVS pick and place" in markdown and "### MVS microwave" not in markdown
     # MSD over the pooled final-evaluation episodes of both seeds: successes 100, 200, 300,
