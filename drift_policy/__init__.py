@@ -5,41 +5,53 @@ model = drift_policy.modulate(unet)            # every Conv1d becomes rank-modul
 drift_policy.max_rank(model)                   # largest per-layer full rank
 drift_policy.set_rank(model, 256, optimizer=opt)   # re-split; the optimizer follows
 plain = drift_policy.demodulate(model)         # ordinary layers, same outputs
+
+Data-parallel training across rank changes: :mod:`drift_policy.distributed`.
 """
 
+try:
+    import torch  # noqa: F401
+except ImportError as error:  # the environments half of the distribution works without torch
+    raise ImportError(
+        "drift_policy needs PyTorch (the torch package), which is not installed: "
+        'pip install "drift-mvs[policy]"'
+    ) from error
+
+from drift_policy.adapted import Replacement, Resplit
 from drift_policy.exceptions import (
     AlreadyModulatedError,
     DriftPolicyError,
+    DriftPolicyWarning,
     ExcludePatternError,
     InvalidRankError,
     NoModulatedLayerError,
     OptimizerStateError,
     PolicyInputError,
     ScheduleError,
+    StaleWrapperError,
     UnsupportedLayerError,
 )
 from drift_policy.lora import LoRALayer, inject_lora, lora_layers, merge_lora, set_lora_rank
 from drift_policy.modulation import (
     RankModulated,
-    Resplit,
     demodulate,
     max_rank,
     modulate,
     modulated_layers,
     ranks,
     reorthonormalize,
-    set_compute_path,
     set_rank,
     trainable_count,
 )
 from drift_policy.optim import rebind_optimizer
 from drift_policy.schedules import RankSchedule, RankScheduler
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 __all__ = [
     "AlreadyModulatedError",
     "DriftPolicyError",
+    "DriftPolicyWarning",
     "ExcludePatternError",
     "InvalidRankError",
     "LoRALayer",
@@ -49,8 +61,10 @@ __all__ = [
     "RankModulated",
     "RankSchedule",
     "RankScheduler",
+    "Replacement",
     "Resplit",
     "ScheduleError",
+    "StaleWrapperError",
     "UnsupportedLayerError",
     "demodulate",
     "inject_lora",
@@ -62,7 +76,6 @@ __all__ = [
     "ranks",
     "rebind_optimizer",
     "reorthonormalize",
-    "set_compute_path",
     "set_lora_rank",
     "set_rank",
     "trainable_count",

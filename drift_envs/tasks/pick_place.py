@@ -11,7 +11,7 @@ from drift_envs.ik.targets import IKTargets
 from drift_envs.mvs_env import MVSEnv
 from drift_envs.rotations import GRIPPER_DOWN
 from drift_envs.scene import TCP_SITE
-from drift_envs.tasks.base import Expert, Task
+from drift_envs.tasks.base import Task
 
 CUBE_HALF = 0.025
 TARGET_XY = (0.45, 0.10)
@@ -21,6 +21,14 @@ MIN_START_DISTANCE = 0.15
 CUBE_X = (0.35, 0.55)
 CUBE_Y = (-0.10, 0.05)
 CUBE_YAW = (-np.pi / 4, np.pi / 4)  # a cube repeats every quarter turn
+# The start pose. The camera looks at the TCP, so the TCP's start decides what the first image
+# shows: over the middle of the cube's start region (x 0.45, y -0.025), 0.25 m up (0.2 m above
+# the cube's top), the whole start region is in the image (a cube anywhere on a 5 x 4 grid
+# over it, turned 0 or 45 deg, shows at least 77 pixels at 96 x 96) and the hand is above the
+# cube, not between it and the camera. See assets/xarm7_dual/README.md, "Start pose and
+# first image".
+START_TCP = (0.45, -0.025, 0.25)
+START_CAMERA = (0.75, -0.30, 0.50)
 
 
 class PickPlaceTask(Task):
@@ -32,9 +40,9 @@ class PickPlaceTask(Task):
 
     def start_targets(self) -> IKTargets:
         return IKTargets(
-            tcp_pos=np.array([0.30, 0.0, 0.30]),
+            tcp_pos=np.array(START_TCP),
             tcp_rot=GRIPPER_DOWN,
-            camera_pos=np.array([0.75, -0.30, 0.50]),
+            camera_pos=np.array(START_CAMERA),
             opening=0.085,
         )
 
@@ -90,11 +98,6 @@ class PickPlaceTask(Task):
         place = 1.0 - np.tanh(10.0 * np.linalg.norm(cube - self.target_pos))
         return float(0.25 * reach + 0.5 * place)
 
-    def make_expert(self, env: MVSEnv) -> Expert:
-        from drift_envs.experts.pick_place import PickPlaceExpert
-
-        return PickPlaceExpert(env)
-
 
 class PickPlaceEnv(MVSEnv):
     """``DriftMVS-PickPlace-v0``: pick up a green cube and put it on a red target.
@@ -137,7 +140,11 @@ class PickPlaceEnv(MVSEnv):
     roll, pitch, yaw (bounds +-pi) relative to a level camera looking along world -x, 12 the
     opening. ``action_space="joint"``: ``Box(-1, 1, (17,))``: gripper rail and camera rail
     (+-0.37 m), the gripper arm's joints 1-7 then the camera arm's joints 1-7 (the xArm7
-    ranges, joints 1, 3, 5, 7 narrowed to +-pi), the opening; sent to the servos directly.
+    ranges, joints 1, 3, 5, 7 narrowed to +-pi, read from the model), the opening; sent to
+    the servos directly. ``env.actions`` is the space's object
+    (:mod:`drift_envs.action_spaces`): its layout (``env.actions.layout``, also
+    ``env.action_layout``) and its maps from actions to servo targets and from expert
+    commands to actions.
 
     ## Observation space
 
@@ -182,12 +189,15 @@ class PickPlaceEnv(MVSEnv):
 
     ## Starting state
 
-    Both arms start in one fixed pose (TCP at (0.30, 0, 0.30) pointing down, gripper open;
-    camera at (0.75, -0.30, 0.50) looking at the fingertips). The cube (0.05 m, 0.1 kg) rests
-    on the floor with its centre drawn uniformly from x in [0.35, 0.55], y in [-0.10, 0.05]
-    (rejection-sampled to lie at least 0.15 m from the target) and a yaw uniform in
-    [-pi/4, pi/4], all from ``self.np_random``. The target is fixed at (0.45, 0.10) on the
-    floor (radius 0.02 m, no collision).
+    Both arms start in one fixed pose: the TCP at (0.45, -0.025, 0.25) pointing down, over the
+    middle of the cube's start region, gripper open; the camera at (0.75, -0.30, 0.50) looking
+    at the fingertips. The camera follows the TCP, so this start is what makes the first image
+    show the work: the cube is in view at reset wherever it starts (at least 20 of its pixels
+    in the 96 x 96 image on all of seeds 0-99, median 102, fewest 71) and the hand is above
+    it, not in front of it. The cube (0.05 m, 0.1 kg) rests on the floor with its centre drawn
+    uniformly from x in [0.35, 0.55], y in [-0.10, 0.05] (rejection-sampled to lie at least
+    0.15 m from the target) and a yaw uniform in [-pi/4, pi/4], all from ``self.np_random``.
+    The target is fixed at (0.45, 0.10) on the floor (radius 0.02 m, no collision).
 
     ## Episode end
 
@@ -206,7 +216,7 @@ class PickPlaceEnv(MVSEnv):
     | action_space     | "reduced_ee"         | "reduced_ee", "ee" or "joint"                   |
     | width, height    | 96, 96               | size of the ``viewpoint`` image                 |
     | render_mode      | None                 | "rgb_array": ``render()`` returns the overview  |
-    | render_width/height | 640, 480          | size of ``render()`` frames                     |
+    | render_width, render_height | 640, 480 | size of ``render()`` frames                |
     | render_quality   | "fast"               | "pretty" adds shadows and 4x multisampling      |
     | reward_type      | "sparse"             | "sparse" or "dense"                             |
     | ik_backend       | "mink"               | "mink" or "placo" (needs the extra ``placo``)   |
@@ -219,4 +229,4 @@ class PickPlaceEnv(MVSEnv):
 
     def __init__(self, **kwargs: Any):
         """Keywords as in the table above (see :class:`drift_envs.mvs_env.MVSEnv`)."""
-        super().__init__(PickPlaceTask(), **kwargs)
+        super().__init__(PickPlaceTask(), **self.check_keywords(kwargs))
