@@ -79,9 +79,9 @@ def weight_change(run_dir: Path, flags: list[str]) -> list[float]:
     from torch import nn
 
     import drift_envs
+    from drift_policy.adapted.layer import AdaptedLayer
     from drift_policy.dagger import DaggerConfig, ExpertGate
     from drift_policy.dagger.adapters import Structure, plan_for
-    from drift_policy.modulation.adapted import AdaptedLayer
 
     run_args = dagger.parse_args(flags)
     experiment = dagger.resolve(run_args)
