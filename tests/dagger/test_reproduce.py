@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+import drift_envs
 from drift_envs.data import EpisodeDataset
 from drift_policy.dagger import MetricsLog, read_metrics, seeds
 from tests.dagger.helpers import load_example
@@ -361,7 +362,9 @@ def test_a_two_row_smoke_sweep_runs_resumes_and_renders(reproduce, tmp_path, cap
     ratio = linear["mbt_offline_s"] / hg["mbt_offline_s"]
     assert _cells(markdown, "Linear")[5] == f"{ratio:.2f}"
     # The demonstrations both runs trained on: seeds in the demonstration band only.
-    demos = EpisodeDataset.open(tmp_path / "demos" / "pick_place-state-2-max48.zarr")
+    demos = EpisodeDataset.open(
+        tmp_path / "demos" / f"pick_place-state-2-max48-envs{drift_envs.__version__}.zarr"
+    )
     demo_seeds = [demos[i].attrs["seed"] for i in range(len(demos))]
     assert demo_seeds == [0, 1] and max(demo_seeds) < seeds.DEMO_LIMIT
     train = set(demo_seeds) | {seeds.online_seed(0, j) for j in (1, 2)}
