@@ -18,8 +18,8 @@ What it does, top to bottom:
    table's r_max/8 at the ``cpu`` preset are one run). An r_min fraction that comes to the
    preset's own r_min is not passed, so that run is the preset's default one.
 2. Unless ``--report-only``: the demonstrations are collected once per task (into
-   ``OUT/demos``, as dagger.py caches them), then the runs that are not finished are run,
-   ``--jobs`` at a time, each in its own process pinned to its own core
+   ``OUT/demos``, as dagger.py caches them), then the runs that are not finished are run
+   seed by seed (the rows of one seed side by side), ``--jobs`` at a time, each in its own process pinned to its own core
    (``os.sched_setaffinity``) with one torch thread; never more runs than this process may
    use cores. A rerun of the same command skips finished runs and resumes unfinished ones
    (dagger.py resumes from its last checkpoint). Each run's output goes to
@@ -420,6 +420,9 @@ def main(args: Args) -> str:
     failed: list[Job] = []
     if not args.report_only:
         runs = [run for rows in planned.values() for row_runs in rows for run in row_runs]
+        # Seed by seed, so that the rows of one seed run side by side (on their own cores)
+        # and share whatever load the machine has: their times compare fairly.
+        runs.sort(key=lambda run: run.seed)
         jobs = [run.job() for run in runs]
         if any(row.expert for row in selected_rows(args, table)):
             jobs += [expert_job(args, task)[0] for task in planned]
