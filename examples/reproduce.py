@@ -19,10 +19,10 @@ What it does, top to bottom:
    preset's own r_min is not passed, so that run is the preset's default one.
 2. Unless ``--report-only``: the demonstrations are collected once per task (into
    ``OUT/demos``, as dagger.py caches them), then the runs that are not finished are run
-   seed by seed (the rows of one seed side by side), ``--jobs`` at a time, each in its own process pinned to its own core
-   (``os.sched_setaffinity``) with one torch thread; never more runs than this process may
-   use cores. A rerun of the same command skips finished runs and resumes unfinished ones
-   (dagger.py resumes from its last checkpoint). Each run's output goes to
+   seed by seed (the rows of one seed side by side), ``--jobs`` at a time, each in its own
+   process pinned to its own core (``os.sched_setaffinity``) with one torch thread; never more
+   runs than this process may use cores. A rerun of the same command skips finished runs and
+   resumes unfinished ones (dagger.py resumes from its last checkpoint). Each run's output goes to
    ``RUN/reproduce.log``; how it ran (core, runs at a time, load average at start and end,
    wall time, exit status) is appended to ``RUN/launches.jsonl`` and, once the run is
    finished, copied into its ``summary.json`` as ``launches``. The benchmark's Expert row is
