@@ -45,7 +45,7 @@ from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 
 from drift_policy import (
-    Resplit,
+    Replacement,
     StaleWrapperError,
     lora_layers,
     rebind_optimizer,
@@ -207,7 +207,7 @@ def inject_lora(
     _inject_lora(module, rank, alpha, layers, exclude, train_bias, generator)
     if optimizer is not None:
         changes = [
-            Resplit(
+            Replacement(
                 layer,
                 name,
                 layer.max_rank,
@@ -240,7 +240,7 @@ def merge_lora(
     if optimizer is not None:
         plain = dict(module.named_modules())
         changes = [
-            Resplit(
+            Replacement(
                 layer,
                 name,
                 layer.current_rank,
