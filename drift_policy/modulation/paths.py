@@ -10,8 +10,10 @@ Training (the factors need gradients):
     Recompose ``W`` (``m n r`` multiply-adds), then one ordinary layer call; the backward pass
     asks the library for the dense weight gradient and projects it onto the factors
     (``2 m n r``). The same kernel calls as a plain layer plus three small products: the cheapest
-    where everything is small. Works for every layer kind (the only path for ConvTranspose1d,
-    Linear and grouped convolutions).
+    where everything is small. Plain autograd, no custom function: measured 100-180 us per
+    layer faster than the same computation as one custom autograd node on (16-256)-channel
+    Conv1d layers (the Python backward's overhead). Works for every layer kind (the only path
+    for ConvTranspose1d, Linear and grouped convolutions).
 ``recompose`` (Conv1d)
     The same forward; backward computes only the input gradient with the library and the factor
     gradients from matrix products on the unfolded input (``2 r (m + n) p``) instead of a dense
@@ -179,38 +181,6 @@ def _compute_dtype(x: Tensor) -> torch.dtype | None:
 # -- the Conv1d training functions ------------------------------------------------------------
 
 
-class _ReferenceConv(torch.autograd.Function):
-    """``reference`` for Conv1d as one autograd node: recompose, convolve; dense gradients from
-    the library, projected onto the factors."""
-
-    @staticmethod
-    def forward(ctx, x, w_frozen, u, s, vh, bias, g, dtype):  # type: ignore[override]
-        p = u * s
-        weight = torch.addmm(w_frozen, p, vh).view(u.shape[0], x.shape[1], g.kernel)
-        if dtype is not None:
-            x, weight = x.to(dtype), weight.to(dtype)
-            bias = None if bias is None else bias.to(dtype)
-        y = F.conv1d(x, weight, bias, g.stride, g.padding, g.dilation)
-        ctx.save_for_backward(x, weight, u, s, vh, p)
-        ctx.g, ctx.has_bias = g, bias is not None
-        return y
-
-    @staticmethod
-    def backward(ctx, dy):  # type: ignore[override]
-        x, weight, u, s, vh, p = ctx.saved_tensors
-        g = ctx.g
-        dy = dy.to(weight.dtype)
-        dx, dw, db = _conv_backward(
-            dy, x, weight, [weight.shape[0]] if ctx.has_bias else None, [g.stride], [g.padding],
-            [g.dilation], False, [0], 1, [ctx.needs_input_grad[0], True, ctx.has_bias],
-        )  # fmt: skip
-        dw = dw.view(u.shape[0], -1).to(u.dtype)
-        gp = dw @ vh.t()
-        gu, gs = _factor_grads(gp, u, s)
-        db = db.to(u.dtype) if ctx.has_bias else None
-        return dx, None, gu, gs, p.t() @ dw, db, None, None
-
-
 class _RecomposeConv(torch.autograd.Function):
     """``recompose``: the reference forward; input gradient from the library, factor gradients
     from products on the unfolded input."""
@@ -291,7 +261,7 @@ class _SplitConv(torch.autograd.Function):
         return dx, None, gu, gs, gvh, db, None, None
 
 
-_CONV_FUNCTIONS = {"reference": _ReferenceConv, "recompose": _RecomposeConv, "split": _SplitConv}
+_CONV_FUNCTIONS = {"recompose": _RecomposeConv, "split": _SplitConv}
 
 
 # -- calls ------------------------------------------------------------------------------------
@@ -300,8 +270,11 @@ _CONV_FUNCTIONS = {"reference": _ReferenceConv, "recompose": _RecomposeConv, "sp
 def reference(
     spec: LayerSpec, x: Tensor, w: SplitWeight, bias: Tensor | None, output_padding: int | None
 ) -> Tensor:
-    """Recompose the weight, then one ordinary layer call, through autograd (any layer kind)."""
-    weight = torch.addmm(w.w_frozen, w.u * w.s, w.vh).view(spec.weight_shape)
+    """Recompose the weight, then one ordinary layer call, all through autograd (any layer
+    kind). The recomposition runs with autocast off, in the factors' dtype; the layer call
+    casts the weight once, as it would a plain layer's."""
+    with torch.autocast(x.device.type, enabled=False):
+        weight = torch.addmm(w.w_frozen, w.u * w.s, w.vh).view(spec.weight_shape)
     return spec.dense(x, weight, bias, output_padding)
 
 
@@ -315,7 +288,7 @@ def train(
 ) -> Tensor:
     """One training call on ``path`` (Conv1d-specific paths fall back to ``reference`` for
     other layers)."""
-    if not fast_conv(spec):
+    if path == "reference" or not fast_conv(spec):
         return reference(spec, x, w, bias, output_padding)
     if x.dim() == 2:  # an unbatched (C, L) input
         return train(path, spec, x.unsqueeze(0), w, bias, output_padding).squeeze(0)
