@@ -175,6 +175,13 @@ FORBIDDEN = [
     ("drift_envs.ik.backend", "mink", "the backend-neutral IK module is backend-neutral"),
     ("drift_envs.ik.backend", "placo", "the backend-neutral IK module is backend-neutral"),
     ("drift_envs.ik.backend", "drift_envs.ik.mink", "the backend-neutral IK module is neutral"),
+    ("drift_policy.adapted", "drift_policy.modulation", "adapted/ is the adapters' shared leaf"),
+    ("drift_policy.adapted", "drift_policy.lora", "adapted/ is the adapters' shared leaf"),
+    ("drift_policy.adapted", "drift_policy.optim", "adapted/ is the adapters' shared leaf"),
+    ("drift_policy.modulation", "drift_policy.lora", "the two adapters do not know each other"),
+    ("drift_policy.lora", "drift_policy.modulation", "the two adapters do not know each other"),
+    ("drift_policy.optim", "drift_policy.modulation", "the optimizer code knows no adapter"),
+    ("drift_policy.optim", "drift_policy.lora", "the optimizer code knows no adapter"),
 ]
 
 # (module, forbidden import prefix, why): also through our modules that it imports.
