@@ -20,7 +20,7 @@ def check_rank(rank: object, where: str) -> int:
     return value
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(repr=False)
 class Replacement:
     """Which trainable tensors of one layer a change replaced, and by what.
 
@@ -36,6 +36,19 @@ class Replacement:
     new_rank: int
     old: dict[str, nn.Parameter]
     new: dict[str, nn.Parameter]
+
+    def __repr__(self) -> str:
+        """One line with the layer's name, the ranks and the tensors' names and shapes: the
+        dataclass default printed the layer and every tensor (a ``set_rank`` echoed in a REPL
+        ran to hundreds of kilobytes)."""
+
+        def tensors(group: dict[str, nn.Parameter]) -> str:
+            return ", ".join(f"{k} {tuple(v.shape)}" for k, v in group.items())
+
+        return (
+            f"Replacement({self.name!r}, rank {self.old_rank} -> {self.new_rank}: "
+            f"{tensors(self.old)} -> {tensors(self.new)})"
+        )
 
 
 #: The name this record had before it also described LoRA injections.

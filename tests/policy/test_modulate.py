@@ -223,3 +223,24 @@ def test_full_rank_keeps_the_parameter_objects():
     before = {id(p) for p in model.parameters()}
     dp.modulate(model)
     assert {id(p) for p in model.parameters()} == before
+
+
+def test_replacement_records_print_one_short_line_each():
+    # What set_rank and set_lora_rank return is echoed in a REPL: the dataclass default
+    # printed every layer and tensor (66,885 characters for one set_rank of the model).
+    model = dp.modulate(make_unet((16, 32, 64)))
+    opt = torch.optim.Adam(model.parameters())
+    changes = dp.set_rank(model, 4, optimizer=opt)
+    assert repr(changes[0]) == (
+        "Replacement('down.0.0.conv1.0', rank 15 -> 4: "
+        "weight (16, 3, 5) -> u (16, 4), s (4,), vh (4, 15))"
+    )
+    back = dp.set_rank(model, 64, optimizer=opt)
+    assert repr(back[0]).startswith("Replacement('down.0.0.conv1.0', rank 4 -> 15: u (16, 4)")
+    lora = dp.inject_lora(make_unet((16, 32, 64)), 8)
+    reinjected = dp.set_lora_rank(lora, 2, torch.optim.Adam(lora.parameters()))
+    for record in (*changes, *back, *reinjected):
+        text = repr(record)
+        assert "\n" not in text and "tensor" not in text and len(text) < 120, text
+        assert text.startswith(f"Replacement({record.name!r}, rank {record.old_rank} -> ")
+    assert len(repr(changes)) < 100 * len(changes)
