@@ -72,9 +72,10 @@ expert-demo: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python benchmarks/env_speed.py
 
-## Rank-modulated training step against the plain one (a few minutes on 2 CPU cores).
+## The DAgger training step, rank-modulated against plain, at the cpu and cpu-large presets'
+## U-Nets (minutes on one CPU core; README "Performance").
 bench-rank: $(STAMP)
-	$(BIN)/python benchmarks/rank_step.py --preset cpu
+	$(BIN)/python benchmarks/policy_step.py --preset unet-32 unet-128
 
 clean:
 	rm -rf $(VENV) $(VISION_VENV) build dist .pytest_cache

@@ -13,6 +13,10 @@
    ``--device cpu``).
 3. ``benchmarks/set_rank.py``-style rank changes of the same network on the device: the time
    of each change of the paper's schedule from r_max to r_max/8 (four of them on the CPU).
+4. A smoke of ``examples/dagger.py --preset paper`` on the device (pixels, ResNet-18-GN, the
+   (512, 1024, 2048) U-Net, batch 256): 3 demonstrations, one bootstrapping epoch, one online
+   iteration, 2 evaluation episodes, in a temporary folder (with ``--device cpu``: the
+   ``smoke`` preset with pixel observations). Needs the ``vision`` extra on a GPU.
 
 Everything prints as it goes; a summary at the end says what passed and how long it took.
 """
@@ -23,6 +27,7 @@ import argparse
 import os
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -47,6 +52,20 @@ def run_tests(device: str) -> bool:
     command = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *TESTS]
     print("$", " ".join(command), flush=True)
     return subprocess.run(command, cwd=ROOT, env=env).returncode == 0
+
+
+def paper_smoke(device: str) -> bool:
+    """One epoch and one iteration of the paper preset (the smoke preset on a CPU)."""
+    preset = ["--preset", "paper", "--demos", "3"] if device == "cuda" else ["--preset", "smoke"]
+    with tempfile.TemporaryDirectory() as out:
+        command = [
+            sys.executable, str(ROOT / "examples" / "dagger.py"), "--algo", "drift-dagger",
+            *preset, "--obs", "pixels_agent_pos", "--device", device, "--offline-epochs", "1",
+            "--online-iterations", "1", "--eval-episodes", "2", "--videos", "0", "--no-plots",
+            "--no-progress", "--out", out,
+        ]  # fmt: skip
+        print("$", " ".join(command), flush=True)
+        return subprocess.run(command, cwd=ROOT).returncode == 0
 
 
 def rank_changes(device: torch.device, dims: tuple[int, ...], ranks: list[int]) -> list[str]:
@@ -109,6 +128,9 @@ def main(argv: list[str] | None = None) -> int:
         f"set_rank {preset} on {device.type}: {len(seconds)} changes, longest "
         f"{max(seconds):.2f} s, total {sum(seconds):.1f} s"
     )
+    smoke = paper_smoke(device.type)
+    report.append(f"examples/dagger.py paper-preset smoke: {'passed' if smoke else 'FAILED'}")
+    ok = ok and smoke
     report.append(f"gpu_check wall time {time.perf_counter() - started:.0f} s")
     print("\n## gpu_check summary\n" + "\n".join(f"- {line}" for line in report), flush=True)
     return 0 if ok else 1

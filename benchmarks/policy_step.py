@@ -46,7 +46,7 @@ ACTION_DIM, STATE_DIM = 10, 16
 class Size:
     """A U-Net size, named by its first width so it cannot be confused with the DAgger
     example's presets (``examples/dagger.py --preset cpu`` is ``unet-32``, ``cpu-large`` is
-    ``unet-128``, ``paper`` is ``unet-256``)."""
+    ``unet-128``, ``paper`` is ``unet-512`` with a ResNet-18 image encoder)."""
 
     down_dims: tuple[int, ...]
     step_embed: int = 256

@@ -14,8 +14,10 @@ layer's kept energy ``||U diag(s) Vh||_F^2`` is compared against the exact top-r
 effective weight (an SVD in float64, untimed).
 
 The rank change's share of training time is given against one training step of the DAgger
-``paper`` preset (the unet-256 policy, batch 256) times the batches of an epoch
-(``--batches-per-epoch``: 100 demonstrations of about 143 steps, 256 per batch, gives 56).
+``paper`` preset's U-Net (unet-512, batch 256, state observations: the paper preset's ResNet-18
+image encoder only adds to the step, so the share is an upper bound) times the batches of an
+epoch (``--batches-per-epoch``: 100 demonstrations of about 126 steps, 256 per batch, gives
+49), on the same threads as the rank changes.
 """
 
 from __future__ import annotations
@@ -54,7 +56,7 @@ class Args:
     steps: int = 1
     energy: bool = False
     epoch_share: bool = True
-    batches_per_epoch: int = 56
+    batches_per_epoch: int = 49
     markdown: str | None = None
     seed: int = 0
 
@@ -85,10 +87,10 @@ def kept_energy(model: torch.nn.Module, before: dict[str, torch.Tensor]) -> list
 
 
 def paper_step_seconds(seed: int) -> float:
-    """Median of three training steps of the DAgger paper preset (unet-256 policy, batch 256,
-    the EMA included), one thread."""
+    """Median of three training steps of the DAgger paper preset's policy (unet-512, batch 256,
+    the EMA included), on the current threads."""
     device = torch.device("cpu")
-    base = make_policy(POLICY_PRESETS["unet-256"], seed, device)
+    base = make_policy(POLICY_PRESETS["unet-512"], seed, device)
     config = build(base, None, "fused", "plain", device)
     run = step_fn(config, make_batch(256, seed, device), device)
     run()
@@ -158,7 +160,8 @@ def main(args: Args) -> dict:
         epoch = step * args.batches_per_epoch
         results["epoch_s"] = epoch
         lines.append(
-            f"one training step of the DAgger paper preset (unet-256, batch 256, one thread): "
+            f"one training step of the DAgger paper preset's policy (unet-512, batch 256, "
+            f"{args.threads} thread(s)): "
             f"{step:.2f} s, so an epoch of {args.batches_per_epoch} batches is {epoch:.0f} s; "
             f"the longest rank change above is {max(times) / epoch:.2%} of it, the median "
             f"{statistics.median(times) / epoch:.2%}"

@@ -64,7 +64,9 @@ def test_python_block_runs_on_its_own(block: readme_blocks.Block, tmp_path: Path
     )
 
 
-def _run(command: list[str], cwd: Path, env: dict[str, str], logs: Path) -> tuple[int | str, str, str]:
+def _run(
+    command: list[str], cwd: Path, env: dict[str, str], logs: Path
+) -> tuple[int | str, str, str]:
     """Exit status, stdout and stderr of ``command``. Output goes to files, not pipes, and a
     command past TIMEOUT_S gets SIGTERM first (torchrun passes it on to its workers, which
     run in sessions of their own and would outlive a SIGKILL of torchrun), then SIGKILL."""
