@@ -127,5 +127,21 @@ def load_average() -> str:
     return " / ".join(f"{v:.2f}" for v in os.getloadavg())
 
 
+def finish(lines: list[str], started: float, markdown: str | None) -> str:
+    """The report's text with its closing line (wall time since ``started``, load average),
+    printed and, with ``markdown``, written to that file."""
+    text = "\n".join(
+        [
+            *lines,
+            f"benchmark wall time {time.perf_counter() - started:.0f} s; load average at the end "
+            f"(1 / 5 / 15 min): {load_average()}",
+        ]
+    )
+    print(text, flush=True)
+    if markdown:
+        Path(markdown).write_text(text + "\n")
+    return text
+
+
 def spread(t: dict[str, float]) -> str:
     return f"{t['q25']:.2f}-{t['q75']:.2f}"

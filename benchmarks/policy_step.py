@@ -326,15 +326,7 @@ def main(args: Args) -> dict:
             continue
         table, results[name] = run_preset(name, args, device)
         lines += [*table, ""]
-    lines.append(
-        f"benchmark wall time {time.perf_counter() - started:.0f} s; load average at the end "
-        f"(1 / 5 / 15 min): {bt.load_average()}"
-    )
-    text = "\n".join(lines)
-    print(text, flush=True)
-    if args.markdown:
-        Path(args.markdown).write_text(text + "\n")
-    results["text"] = text
+    results["text"] = bt.finish(lines, started, args.markdown)
     return results
 
 

@@ -341,16 +341,7 @@ def main(args: Args) -> dict:
     if args.check_paths:
         lines += ["", "### Compute paths against isolated layer timings", ""]
         lines += check_paths(base, batch, device, top)
-    lines += [
-        "",
-        f"benchmark wall time {time.perf_counter() - started:.0f} s; "
-        f"load average at the end (1 / 5 / 15 min): {bt.load_average()}",
-    ]
-    text = "\n".join(lines)
-    print(text)
-    if args.markdown:
-        Path(args.markdown).write_text(text + "\n")
-    results["text"] = text
+    results["text"] = bt.finish([*lines, ""], started, args.markdown)
     return results
 
 

@@ -166,15 +166,7 @@ def main(args: Args) -> dict:
             f"the longest rank change above is {max(times) / epoch:.2%} of it, the median "
             f"{statistics.median(times) / epoch:.2%}"
         )
-    lines.append(
-        f"benchmark wall time {time.perf_counter() - started:.0f} s; load average at the end "
-        f"{bt.load_average()}"
-    )
-    text = "\n".join(lines)
-    print(text, flush=True)
-    if args.markdown:
-        Path(args.markdown).write_text(text + "\n")
-    results["text"] = text
+    results["text"] = bt.finish(lines, started, args.markdown)
     return results
 
 
