@@ -20,17 +20,19 @@ the exact top-r energy ``sum(sigma_i^2, i <= r)``.
 - When the subspace would be more than half of the smaller side (high ranks), or the
   iteration does not converge, the split is exact: the eigendecomposition of the smaller Gram
   matrix (``min(m, n)^2 max(m, n)`` multiply-adds and an eigendecomposition of that size, the
-  dominant cost at the paper's size), or a full SVD when a division by small singular values
-  would lose accuracy.
+  dominant cost at the paper's size; in float32 for a float32 weight whose kept singular
+  values are within a factor 10 of the largest, else in float64), or a full SVD when a
+  division by small singular values would lose accuracy.
 - :func:`reorthonormalized` (the appendix's re-orthonormalisation) takes the SVD of
   ``U diag(s) Vh`` in its own factors: Cholesky of the r x r Gram matrices, SVD of the core.
 
 Large products run in the weight's dtype (float16/bfloat16 in float32); the small k x k
-problems run in float64. The range finder's Gaussian matrix comes from a fixed seed on a local
-generator, so nothing depends on (or consumes) the global random state. Every result has a
-canonical sign (the largest entry of each left singular vector is positive): two layers with
-the same weight split into the same factors whatever sign a decomposition returned, which makes
-re-splits deterministic and keeps data-parallel replicas in step.
+problems of the subspace iteration run in float64. The range finder's Gaussian matrix comes
+from a fixed seed on a local generator, so nothing depends on (or consumes) the global random
+state. Every result has a canonical sign (the largest entry of each left singular vector is
+positive): two layers with the same weight split into the same factors whatever sign a
+decomposition returned, which makes re-splits deterministic and keeps data-parallel replicas in
+step.
 """
 
 from __future__ import annotations
@@ -45,6 +47,12 @@ _SEED = 0x5EED
 #: energy; give up (and split exactly) after this many power steps.
 _TOLERANCE = 5e-5
 _MAX_STEPS = 8
+#: The Gram route of a float32 weight decomposes the Gram matrix in float32 (half the time of
+#: float64 at 2048 x 2048) when the kept singular values stay within this factor of the
+#: largest: measured at 2048 x 10240, rank 1500, the right factors' orthonormality error was
+#: 3e-6 at s_r / s_1 = 0.32 and 2e-5 at 0.1 (float64: below 5e-6), 3e-4 at 0.03. Below the
+#: floor the decomposition is redone in float64.
+_FLOAT32_EIGH_FLOOR = 0.1
 
 
 def working_dtype(dtype: torch.dtype) -> torch.dtype:
@@ -63,10 +71,11 @@ def canonical_signs(u: Tensor, vh: Tensor) -> tuple[Tensor, Tensor]:
     return u * signs, vh * signs.unsqueeze(1)
 
 
-def _eigh_desc(gram: Tensor) -> tuple[Tensor, Tensor]:
-    """Eigenvalues (descending, clamped at 0) and eigenvectors of a symmetric matrix, in f64."""
-    evals, evecs = torch.linalg.eigh(gram.to(F64))
-    return evals.flip(0).clamp_min(0.0), evecs.flip(1)
+def _eigh_desc(gram: Tensor, dtype: torch.dtype = F64) -> tuple[Tensor, Tensor]:
+    """Eigenvalues (descending, clamped at 0) and eigenvectors of a symmetric matrix, computed
+    in ``dtype`` and returned in float64."""
+    evals, evecs = torch.linalg.eigh(gram.to(dtype))
+    return evals.flip(0).clamp_min(0.0).to(F64), evecs.flip(1).to(F64)
 
 
 def _orth(y: Tensor) -> Tensor:
@@ -89,18 +98,25 @@ def _well_conditioned(s: Tensor, dtype: torch.dtype) -> bool:
 
 def _top_from_gram(matrix: Tensor, rank: int) -> tuple[Tensor, Tensor, Tensor, Tensor] | None:
     """Top triplets from the eigendecomposition of the smaller Gram matrix, and the frozen rest
-    computed from whichever side is cheaper (the kept or the dropped eigenvectors)."""
+    computed from whichever side is cheaper: the exact residual ``W - U diag(s) Vh``, or (when
+    fewer directions are dropped than half the kept ones) the projection onto the dropped
+    eigenvectors, which is the residual only for eigenvectors orthogonal to float64 accuracy."""
     m, n = matrix.shape
     wide = m <= n
     side = matrix if wide else matrix.t()  # (short, long)
-    evals, evecs = _eigh_desc(side @ side.t())
+    short = side.shape[0]
+    project = 2 * (short - rank) < rank
+    gram = side @ side.t()
+    evals, evecs = _eigh_desc(gram, F64 if project else gram.dtype)
     s = evals[:rank].sqrt()
+    if not project and gram.dtype != F64 and not bool(s[-1] >= _FLOAT32_EIGH_FLOOR * s[0]):
+        evals, evecs = _eigh_desc(gram)  # float64: the vectors of small s need the digits
+        s = evals[:rank].sqrt()
     if not _well_conditioned(s, matrix.dtype):
         return None
     top = evecs[:, :rank].to(matrix.dtype)
     other = top.t() @ side / s.to(matrix.dtype).unsqueeze(1)  # (rank, long)
-    short = side.shape[0]
-    if 2 * (short - rank) < rank:  # project onto the dropped eigenvectors: fewer products
+    if project:
         bottom = evecs[:, rank:].to(matrix.dtype)
         rest = bottom @ (bottom.t() @ side)
     else:

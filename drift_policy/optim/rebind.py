@@ -39,7 +39,12 @@ from torch import Tensor, nn
 
 from drift_policy.adapted.layer import Replacement
 from drift_policy.exceptions import DriftPolicyError, OptimizerStateError
-from drift_policy.optim.transport import MomentMap, TrainableFactors, floor_second_moment
+from drift_policy.optim.transport import (
+    MomentMap,
+    TrainableFactors,
+    compute_dtype,
+    floor_second_moment,
+)
 
 MomentPolicy = Literal["project", "reset"]
 MOMENT_POLICIES = ("project", "reset")
@@ -74,14 +79,10 @@ def check_optimizer(
                 )
 
 
-def _factors(tensors: dict[str, nn.Parameter]) -> TrainableFactors | None:
+def _factors(tensors: dict[str, nn.Parameter], dtype: torch.dtype) -> TrainableFactors | None:
     if "weight" in tensors:
         return None
-    return tuple(tensors[k].detach().to(torch.float64) for k in ("u", "s", "vh"))  # type: ignore[return-value]
-
-
-def _matrix(value: Tensor, m: int) -> Tensor:
-    return value.detach().reshape(m, -1).to(torch.float64)
+    return tuple(tensors[k].detach().to(dtype) for k in ("u", "s", "vh"))  # type: ignore[return-value]
 
 
 def carry_state(optimizer: torch.optim.Optimizer, change: Replacement, group: dict) -> dict:
@@ -91,7 +92,8 @@ def carry_state(optimizer: torch.optim.Optimizer, change: Replacement, group: di
     if not keys:
         return {}
     m = change.layer.matrix_shape[0]
-    moment_map = MomentMap(_factors(change.old), _factors(change.new))
+    dtype = compute_dtype(next(iter(change.old.values())).dtype)
+    moment_map = MomentMap(_factors(change.old, dtype), _factors(change.new, dtype))
     out: dict[str, dict] = {name: {} for name in change.new}
     for key in sorted(keys):
         values = {name: state.get(key) for name, state in states.items()}
@@ -109,7 +111,8 @@ def carry_state(optimizer: torch.optim.Optimizer, change: Replacement, group: di
             for name, param in change.old.items():
                 value = present.get(name)
                 value = torch.zeros_like(param) if value is None else value
-                inputs[name] = _matrix(value, m) if name == "weight" else value.double()
+                value = value.detach().to(dtype)
+                inputs[name] = value.reshape(m, -1) if name == "weight" else value
             carry = moment_map.linear if key in FIRST_MOMENT_KEYS else moment_map.quadratic
             for name, value in carry(inputs).items():
                 target = change.new[name]

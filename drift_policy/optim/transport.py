@@ -25,9 +25,20 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-#: (U, s, Vh) of a layer's trainable part, in float64; None stands for a dense trainable weight.
+#: (U, s, Vh) of a layer's trainable part, in the compute dtype; None stands for a dense
+#: trainable weight.
 TrainableFactors = tuple[Tensor, Tensor, Tensor]
 Moments = dict[str, Tensor]
+F64 = torch.float64
+#: The normal equations are used when the column-scaled Gram matrix C of the old factors has
+#: ||C - I||_F below this: then cond(C) <= (1 + 0.5) / (1 - 0.5) = 3, and solving through C
+#: loses at most about one decimal digit. Factors further from orthogonal take the SVD route.
+_GRAM_DEPARTURE = 0.5
+
+
+def compute_dtype(dtype: torch.dtype) -> torch.dtype:
+    """The dtype the maps run in: float64 for float64 tensors, float32 otherwise."""
+    return F64 if dtype == F64 else torch.float32
 
 
 def _safe_inverse(s: Tensor) -> Tensor:
@@ -36,9 +47,46 @@ def _safe_inverse(s: Tensor) -> Tensor:
     return torch.where(s.abs() > tiny, 1.0 / s, torch.zeros_like(s))
 
 
+def _gram_inverse(basis: Tensor) -> Tensor | None:
+    """``(B^T B)^-1`` in float64 for a tall ``basis`` B (m x r) of near-orthogonal columns
+    (trained factors that started orthonormal), or None when its Gram matrix is not provably
+    well conditioned. The r x r Gram matrix costs ``r^2 m`` multiply-adds in the basis's dtype;
+    its Cholesky factor and inverse are r x r problems in float64."""
+    gram = (basis.t() @ basis).to(F64)
+    scale = gram.diagonal().clamp_min(torch.finfo(F64).tiny).rsqrt()  # D: unit columns B D
+    unit = gram * scale.unsqueeze(0) * scale.unsqueeze(1)  # C = D G D
+    eye = torch.eye(unit.shape[0], dtype=F64, device=unit.device)
+    if not float(torch.linalg.matrix_norm(unit - eye)) < _GRAM_DEPARTURE:
+        return None
+    factor, info = torch.linalg.cholesky_ex(unit)
+    if int(info) != 0:
+        return None
+    return torch.cholesky_inverse(factor) * scale.unsqueeze(0) * scale.unsqueeze(1)  # D C^-1 D
+
+
+def least_squares(basis: Tensor, target: Tensor) -> Tensor:
+    """``X`` minimising ``||basis X - target||`` (``pinv(basis) @ target``) for a tall basis
+    of full column rank: normal equations when :func:`_gram_inverse` allows, else the SVD
+    pseudo-inverse in float64."""
+    inverse = _gram_inverse(basis)
+    if inverse is None:
+        return (torch.linalg.pinv(basis.to(F64)) @ target.to(F64)).to(basis.dtype)
+    return inverse.to(basis.dtype) @ (basis.t() @ target)
+
+
+def pseudo_inverse(basis: Tensor) -> Tensor:
+    """``pinv(basis)`` (r x m) of a tall matrix of full column rank (m x r), as
+    :func:`least_squares` computes it."""
+    inverse = _gram_inverse(basis)
+    if inverse is None:
+        return torch.linalg.pinv(basis.to(F64)).to(basis.dtype)
+    return inverse.to(basis.dtype) @ basis.t()
+
+
 class MomentMap:
     """Maps the moments of one layer's old trainable tensors (``{"weight": W-shaped (m, n)}``
-    or ``{"u", "s", "vh"}``) to moments of its new ones. All tensors in float64."""
+    or ``{"u", "s", "vh"}``) to moments of its new ones. The factors and moments come in one
+    compute dtype (:func:`compute_dtype`); the small r x r systems are solved in float64."""
 
     def __init__(self, old: TrainableFactors | None, new: TrainableFactors | None) -> None:
         if old is None and new is None:
@@ -47,16 +95,16 @@ class MomentMap:
         if old is not None and new is not None:
             u, s, vh = old
             u2, s2, vh2 = new
-            self.a = torch.linalg.pinv(vh.t()) @ vh2.t()  # Vh'^T ~ Vh^T A
-            self.b = torch.linalg.pinv(u) @ u2  # U' ~ U B
+            self.a = least_squares(vh.t(), vh2.t())  # Vh'^T ~ Vh^T A
+            self.b = least_squares(u, u2)  # U' ~ U B
             inv = _safe_inverse(s)
             self.coef_u = inv.unsqueeze(1) * self.a * s2  # g_U' = g_U coef_u
             self.coef_vh = (inv.unsqueeze(1) * self.b * s2).t()  # g_Vh' = coef_vh g_Vh
         elif old is not None:
             u, s, vh = old
             self.inv = _safe_inverse(s)
-            self.u_dual = torch.linalg.pinv(u).t()  # U^T u_dual = I
-            self.vh_dual = torch.linalg.pinv(vh.t())  # vh_dual Vh^T = I
+            self.u_dual = pseudo_inverse(u).t()  # U^T u_dual = I
+            self.vh_dual = pseudo_inverse(vh.t())  # vh_dual Vh^T = I
 
     def linear(self, first: Moments) -> Moments:
         """Carry a first moment (anything that averages gradients)."""
@@ -73,8 +121,13 @@ class MomentMap:
             correction = self.u_dual @ (u.t() @ right) @ self.vh_dual
             return {"weight": self.u_dual @ left + right @ self.vh_dual - correction}
         inv = _safe_inverse(s)
-        # K = U^T G Vh^T from both factor moments, its diagonal from the moment of s.
-        k = 0.5 * (inv.unsqueeze(1) * (first["vh"] @ vh.t()) + (u.t() @ first["u"]) * inv)
+        # K = U^T G Vh^T from the factor moment of the shorter side (r^2 min(m, n)
+        # multiply-adds; either side gives K when the moments come from one G), its diagonal
+        # from the moment of s.
+        if u.shape[0] <= vh.shape[1]:
+            k = (u.t() @ first["u"]) * inv
+        else:
+            k = inv.unsqueeze(1) * (first["vh"] @ vh.t())
         k = k - torch.diag(torch.diagonal(k)) + torch.diag(first["s"])
         return {
             "u": first["u"] @ self.coef_u,
@@ -106,9 +159,11 @@ class MomentMap:
 def floor_second_moment(
     first: Tensor, second: Tensor, step: float, betas: tuple[float, float]
 ) -> Tensor:
-    """``second`` raised where needed so that Adam's bias-corrected ``v >= m^2``."""
+    """``second`` raised where needed so that Adam's bias-corrected ``v >= m^2`` (in place:
+    ``second`` is a carried moment this module made)."""
     beta1, beta2 = betas
+    second = second.clamp_min_(0.0)
     if step <= 0:
-        return second.clamp_min(0.0)
+        return second
     scale = (1.0 - beta2**step) / (1.0 - beta1**step) ** 2
-    return torch.maximum(second.clamp_min(0.0), first.square() * scale)
+    return torch.maximum(second, first.square().mul_(scale), out=second)

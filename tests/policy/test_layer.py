@@ -130,6 +130,26 @@ def test_split_routes_match_a_full_svd(shape, rank, decay):
         assert rel_err((u * s) @ vh, _best_rank(w, rank)) < 1e-6
 
 
+@pytest.mark.parametrize(("decay", "orthonormal_atol"), [(1.0, 5e-6), (3.0, 5e-5)])
+def test_float32_gram_route_keeps_factors_orthonormal(decay, orthonormal_atol):
+    """A float32 weight split through the Gram matrix (rank 150 of 256: the exact route)
+    decomposes the Gram matrix in float32 only while the kept singular values stay within a
+    factor 10 of the largest; past that (s_r / s_1 = 0.018 here) float32 eigenvectors would
+    leave the right factors 2e-4 from orthonormal, so it is redone in float64."""
+    torch.manual_seed(0)
+    m, n, rank = 256, 1024, 150
+    q1, _ = torch.linalg.qr(torch.randn(m, m, dtype=torch.float64))
+    q2, _ = torch.linalg.qr(torch.randn(n, m, dtype=torch.float64))
+    w = ((q1 * torch.logspace(0, -decay, m, dtype=torch.float64)) @ q2.t()).float()
+    u, s, vh, frozen = split.split_dense(w, rank)
+    eye = torch.eye(rank)
+    assert (u.t() @ u - eye).abs().max() < orthonormal_atol
+    assert (vh @ vh.t() - eye).abs().max() < orthonormal_atol
+    assert rel_err(frozen + (u * s) @ vh, w) < 1e-6
+    exact = torch.linalg.svdvals(w.double())[:rank].square().sum()
+    assert float(((u * s) @ vh).double().square().sum() / exact) >= 0.9999
+
+
 def test_rank_deficient_weights_fall_back_to_a_full_svd():
     w = torch.randn(20, 3, dtype=torch.float64) @ torch.randn(3, 40, dtype=torch.float64)
     for rank in (2, 6):  # subspace iteration, then the Gram route would divide by ~0

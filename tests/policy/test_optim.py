@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import math
 
 import pytest
 import torch
@@ -10,6 +11,7 @@ from policy_helpers import make_unet, optimize, rel_err, unet_inputs
 from torch import nn
 
 import drift_policy as dp
+from drift_policy.optim import transport
 
 BETAS = (0.9, 0.999)
 
@@ -73,10 +75,10 @@ def test_two_groups_new_factors_join_their_layer_group():
     assert [id(p) for p in opt.param_groups[1]["params"]] == [id(p) for p in rest]
 
 
-def _linear_loss_layer(seed=0):
+def _linear_loss_layer(seed=0, dtype=torch.float64):
     torch.manual_seed(seed)
-    layer = dp.modulate(nn.Conv1d(6, 9, 3).double())
-    target = torch.randn(9, 6, 3, dtype=torch.float64)
+    layer = dp.modulate(nn.Conv1d(6, 9, 3).to(dtype))
+    target = torch.randn(9, 6, 3, dtype=dtype)
     return layer, target
 
 
@@ -95,8 +97,11 @@ def _grad_at(layer, target):
     )
 
 
-def test_adam_first_moments_carried_exactly_dense_to_factors_and_down():
-    layer, target = _linear_loss_layer()
+@pytest.mark.parametrize(("dtype", "tol"), [(torch.float64, 1e-10), (torch.float32, 1e-5)])
+def test_adam_first_moments_carried_exactly_dense_to_factors_and_down(dtype, tol):
+    """The maps run in the parameters' dtype (float32 moments of float32 factors: exact to
+    float32 rounding)."""
+    layer, target = _linear_loss_layer(dtype=dtype)
     net = nn.Sequential(layer)
     opt = torch.optim.Adam(net.parameters(), lr=1e-14, betas=BETAS)  # weights do not move
     k = 7
@@ -106,17 +111,33 @@ def test_adam_first_moments_carried_exactly_dense_to_factors_and_down():
     for key, param in layer.trainable_tensors().items():
         state = opt.state[param]
         assert int(state["step"]) == k
-        assert rel_err(state["exp_avg"], (1 - BETAS[0] ** k) * true[key]) < 1e-10, key
+        assert rel_err(state["exp_avg"], (1 - BETAS[0] ** k) * true[key]) < tol, key
         # The carried second moment keeps Adam's bias-corrected v >= m^2.
         m_hat = state["exp_avg"] / (1 - BETAS[0] ** k)
         v_hat = state["exp_avg_sq"] / (1 - BETAS[1] ** k)
-        assert (v_hat >= m_hat.square() * (1 - 1e-12)).all(), key
+        assert (v_hat >= m_hat.square() * (1 - 100 * tol)).all(), key
     optimize(opt, lambda: _linear_loss(layer, target), k)
     dp.set_rank(net, 2, optimizer=opt)
     true = _grad_at(layer, target)
     for key, param in layer.trainable_tensors().items():
         expected = (1 - BETAS[0] ** (2 * k)) * true[key]
-        assert rel_err(opt.state[param]["exp_avg"], expected) < 1e-8, key
+        assert rel_err(opt.state[param]["exp_avg"], expected) < 100 * tol, key
+
+
+@pytest.mark.parametrize("condition", [1.0, 1e6])
+def test_moment_maps_solve_least_squares_like_pinv(condition):
+    """The maps' least-squares solves take the normal equations only for near-orthogonal
+    bases (trained factors) and the SVD pseudo-inverse otherwise: both agree with
+    ``torch.linalg.pinv``, also where the normal equations would lose half the digits."""
+    g = torch.Generator().manual_seed(0)
+    q, _ = torch.linalg.qr(torch.randn(300, 40, generator=g, dtype=torch.float64))
+    mix, _ = torch.linalg.qr(torch.randn(40, 40, generator=g, dtype=torch.float64))
+    basis = (q * torch.logspace(0, -math.log10(condition), 40, dtype=torch.float64)) @ mix.t()
+    basis = basis + 1e-3 * torch.randn(300, 40, generator=g, dtype=torch.float64) / condition
+    target = torch.randn(300, 7, generator=g, dtype=torch.float64)
+    expected = torch.linalg.pinv(basis)
+    assert rel_err(transport.pseudo_inverse(basis), expected) < 1e-9
+    assert rel_err(transport.least_squares(basis, target), expected @ target) < 1e-9
 
 
 def test_sgd_momentum_carried_exactly():
