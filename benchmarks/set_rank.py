@@ -11,7 +11,7 @@ Adam steps between changes (lr 1e-4, a small batch: the factors move away from t
 that the next one starts from trained factors as in a run). Each ``set_rank`` call is timed
 (wall clock, with the optimizer rebound as the loop does). With ``--energy`` every factored
 layer's kept energy ``||U diag(s) Vh||_F^2`` is compared against the exact top-r energy of its
-effective weight (an SVD in float64, untimed).
+effective weight (the eigenvalues of its Gram matrix in float64, untimed).
 
 The rank change's share of training time is given against one training step of the DAgger
 ``paper`` preset's U-Net (unet-512, batch 256, state observations: the paper preset's ResNet-18
@@ -79,7 +79,11 @@ def kept_energy(model: torch.nn.Module, before: dict[str, torch.Tensor]) -> list
     for name, layer in dp.modulated_layers(model):
         if layer.is_dense:
             continue
-        exact = torch.linalg.svdvals(before[name])[: layer.current_rank].square().sum()
+        # The exact top-r energy: the r largest eigenvalues of the smaller Gram matrix, in
+        # float64 (the same figure as squared singular values, minutes faster at 2048 x 10240).
+        w = before[name]
+        gram = w @ w.t() if w.shape[0] <= w.shape[1] else w.t() @ w
+        exact = torch.linalg.eigvalsh(gram).flip(0)[: layer.current_rank].sum()
         u, s, vh = (t.detach().double() for t in (layer.u, layer.s, layer.vh))
         kept = ((u * s) @ vh).square().sum()
         out.append(float(kept / exact))

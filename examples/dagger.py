@@ -242,28 +242,6 @@ PRESETS: dict[str, Preset] = {
         image_encoder="resnet18",
         crop=84,
     ),
-    # Learning from the arm camera on a 2-core CPU: the cpu preset with the viewpoint image
-    # (96 x 96, random 84 x 84 crops) and agent_pos through a small GroupNorm CNN with a
-    # spatial-softmax pool; 40 online iterations (found on the validation seeds: hg-dagger
-    # reached 0.77 after 30 and 0.90 after 40).
-    "cpu-pixels": Preset(
-        demos=20,
-        down_dims=(32, 64, 128),
-        step_embed_dim=128,
-        offline_epochs=50,
-        online_iterations=40,
-        online_epochs=2.0,
-        batch_size=64,
-        lr=1e-3,
-        r_min=16,
-        full_rank_margin=2,
-        takeover_steps=32,
-        eval_every=10,
-        eval_episodes=30,
-        obs="pixels_agent_pos",
-        image_widths=(16, 32),
-        crop=84,
-    ),
 }
 # make demo: the cpu preset's bootstrapping, then five online iterations and one evaluation.
 PRESETS["demo"] = dataclasses.replace(
@@ -272,6 +250,17 @@ PRESETS["demo"] = dataclasses.replace(
 # The size the authors' code shipped (issue 13): r_max 512, r_min = 64.
 PRESETS["cpu-large"] = dataclasses.replace(
     PRESETS["cpu"], down_dims=(128, 256, 512), r_min=Fraction(1, 8)
+)
+# Learning from the arm camera on a 2-core CPU: the cpu preset with the viewpoint image
+# (96 x 96, random 84 x 84 crops) and agent_pos through a small GroupNorm CNN with a
+# spatial-softmax pool; 40 online iterations (found on the validation seeds: hg-dagger
+# reached 0.77 after 30 and 0.90 after 40).
+PRESETS["cpu-pixels"] = dataclasses.replace(
+    PRESETS["cpu"],
+    online_iterations=40,
+    obs="pixels_agent_pos",
+    image_widths=(16, 32),
+    crop=84,
 )
 # Where a preset differs by task: the paper's microwave runs 75 demonstrations and 35
 # bootstrapping epochs.

@@ -300,8 +300,8 @@ def test_every_option_has_help_text_and_its_default(script):
             module.Args, "test", {n: module._preset_values(n) for n in module.OVERRIDES}
         ).format_help()
         expected = (
-            "(default: the preset's: smoke 8, cpu 16, paper 256, cpu-pixels 16, demo 16, "
-            "cpu-large 1/8)"
+            "(default: the preset's: smoke 8, cpu 16, paper 256, demo 16, cpu-large 1/8, "
+            "cpu-pixels 16)"
         )
         assert expected in (" ".join(help_text.split()))
     if script == "collect_demos":
