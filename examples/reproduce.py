@@ -2,7 +2,7 @@
 
     .venv/bin/python examples/reproduce.py decay --preset cpu --seeds 3 --jobs 2
     .venv/bin/python examples/reproduce.py benchmark --preset cpu --seeds 3 --jobs 2
-    .venv/bin/python examples/reproduce.py mbt --preset cpu-large --seeds 2 --jobs 2
+    .venv/bin/python examples/reproduce.py mbt --preset cpu-large --seeds 3 --jobs 2
     .venv/bin/python examples/reproduce.py rmin --preset cpu --report-only
 
 Tables (``examples/paper_tables.py`` holds their rows and the paper's numbers): ``decay``
