@@ -97,8 +97,13 @@ def _grad_at(layer, target):
     )
 
 
-@pytest.mark.parametrize(("dtype", "tol"), [(torch.float64, 1e-10), (torch.float32, 1e-5)])
-def test_adam_first_moments_carried_exactly_dense_to_factors_and_down(dtype, tol):
+@pytest.mark.parametrize(
+    ("dtype", "tol", "floor_tol", "down_tol"),
+    [(torch.float64, 1e-10, 1e-12, 1e-8), (torch.float32, 1e-5, 1e-6, 1e-3)],
+)
+def test_adam_first_moments_carried_exactly_dense_to_factors_and_down(
+    dtype, tol, floor_tol, down_tol
+):
     """The maps run in the parameters' dtype (float32 moments of float32 factors: exact to
     float32 rounding)."""
     layer, target = _linear_loss_layer(dtype=dtype)
@@ -115,13 +120,13 @@ def test_adam_first_moments_carried_exactly_dense_to_factors_and_down(dtype, tol
         # The carried second moment keeps Adam's bias-corrected v >= m^2.
         m_hat = state["exp_avg"] / (1 - BETAS[0] ** k)
         v_hat = state["exp_avg_sq"] / (1 - BETAS[1] ** k)
-        assert (v_hat >= m_hat.square() * (1 - 100 * tol)).all(), key
+        assert (v_hat >= m_hat.square() * (1 - floor_tol)).all(), key
     optimize(opt, lambda: _linear_loss(layer, target), k)
     dp.set_rank(net, 2, optimizer=opt)
     true = _grad_at(layer, target)
     for key, param in layer.trainable_tensors().items():
         expected = (1 - BETAS[0] ** (2 * k)) * true[key]
-        assert rel_err(opt.state[param]["exp_avg"], expected) < 100 * tol, key
+        assert rel_err(opt.state[param]["exp_avg"], expected) < down_tol, key
 
 
 @pytest.mark.parametrize("condition", [1.0, 1e6])
