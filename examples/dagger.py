@@ -25,7 +25,8 @@ a flag overrides (``--decay``, ``--r-min``, ...). Its folder,
 ``OUT/TASK-OBS-PRESET/VARIANT-sSEED``, names the algorithm and every flag that differs from
 the preset (``drift-dagger-decay=linear-r_min=1of8-s0``), so two variants never share a
 folder. Run the same command again after a crash or a kill and it continues from the last
-complete epoch or iteration (it says so), or, for a finished run, prints its table and stops.
+complete epoch or iteration (it says so), or, for a finished run, prints its table and stops
+(with ``--videos N`` it first films the finished policy from the checkpoint, training nothing).
 Options that do not change what is computed are not settings and may differ between the
 parts of a resumed run: ``--out`` and ``--run-dir`` (where), ``--threads`` (speed; each part's
 threads and load are recorded in the summary's ``sessions``), ``--videos``, ``--plots``,
@@ -332,7 +333,8 @@ class Args:
     threads: int | None = None
     """torch CPU threads (none: torch's default); not a setting of the run"""
     videos: int = 2
-    """how many learner-only evaluation episodes to write as mp4 at the end (a count)"""
+    """how many learner-only evaluation episodes to write as mp4 at the end (a count; for a
+    finished run, from its checkpoint)"""
     plots: bool = True
     """draw the run's plots into RUN/plots at the end"""
     progress: bool = True
@@ -708,6 +710,20 @@ def write_videos(runner: DaggerRunner, experiment: Experiment, count: int) -> li
     return paths
 
 
+def film_finished_run(args: Args, experiment: Experiment, run_dir: Path, world: World) -> None:
+    """``--videos`` on a finished run: its checkpoint's policy, filmed as at the end of the
+    run (nothing trains, and no file of the run changes)."""
+    runner = make_runner(args, experiment, run_dir, world)
+    try:
+        if not runner.restore():
+            raise SystemExit(f"{run_dir} has a summary but no checkpoint to film")
+        if world.is_main:
+            write_videos(runner, experiment, args.videos)
+    finally:
+        runner.online.close()  # type: ignore[attr-defined]
+        runner.env.close()
+
+
 def show_config(args: Args, experiment: Experiment) -> dict[str, Any]:
     """The resolved configuration: the experiment, its folder and the loop's DaggerConfig
     (the network is built on the meta device: nothing is allocated)."""
@@ -878,6 +894,8 @@ def run(args: Args, experiment: Experiment, world: World) -> dict[str, Any]:
         open_run_folder(args, experiment, run_dir) if world.is_main else None
     )
     if finished is not None:
+        if args.videos > 0:
+            film_finished_run(args, experiment, run_dir, world)
         if world.is_main:
             plot_results.print_run(finished, title)
         return finished

@@ -188,6 +188,16 @@ class DaggerRunner:
             (self.run_dir / SUMMARY).write_text(json.dumps(summary, indent=2) + "\n")
         return self.world.broadcast(summary)
 
+    def restore(self) -> bool:
+        """Load the run's checkpoint (policy, optimizer, EMA and counters) without training:
+        the trained policy of a finished run, to film or evaluate it. Every process calls it
+        (as on resuming). False if the run has no checkpoint."""
+        saved = resume.load(self.run_dir / resume.CHECKPOINT)
+        if saved is None:
+            return False
+        self.state = self._resume(saved, say=False)
+        return True
+
     def _say(self, message: str) -> None:
         if self.log is not None:
             self.log(message)
@@ -211,7 +221,7 @@ class DaggerRunner:
                 self.metrics.truncate(0)
         return RunState(structure)
 
-    def _resume(self, saved: dict[str, Any]) -> RunState:
+    def _resume(self, saved: dict[str, Any], say: bool = True) -> RunState:
         resume.check_config(saved["config"], self.config.to_dict(), self.run_dir)
         resume.check_world_size(saved, self.world.size, self.run_dir)
         state = RunState.from_dict(saved["state"])
@@ -223,7 +233,8 @@ class DaggerRunner:
         self.world.barrier()  # the store is cut back before anyone reads it
         for index in range(saved["online_episodes"]):
             self._add_episode(self.online, index)
-        self._say(f"resuming {self.run_dir}: {state.describe(self.config)}")
+        if say:
+            self._say(f"resuming {self.run_dir}: {state.describe(self.config)}")
         return state
 
     def _checkpoint(self, state: RunState) -> None:

@@ -14,6 +14,7 @@ import time
 from fractions import Fraction
 from pathlib import Path
 
+import imageio.v2 as imageio
 import numpy as np
 import pytest
 import torch
@@ -160,8 +161,12 @@ def test_finished_runs_resume_with_other_display_options_and_fresh_starts_over(
     dagger, out, tmp_path, capsys
 ):
     run_dir = tmp_path / "run"
-    first = dagger.main(smoke_args(dagger, out, run_dir))
+    first = dagger.main(smoke_args(dagger, out, run_dir, videos=1))
     metrics = (run_dir / "metrics.jsonl").read_text()
+    files = {path.name: path.read_bytes() for path in run_dir.iterdir() if path.is_file()}
+    video = run_dir / "videos" / "eval_seed200000.mp4"
+    filmed_at_the_end = imageio.mimread(video)
+    video.unlink()
     demos = demo_cache(out, "pick_place-state-2-max48")
     demos_stamp = (demos.stat().st_ino, demos.stat().st_mtime_ns)
     capsys.readouterr()
@@ -176,7 +181,13 @@ def test_finished_runs_resume_with_other_display_options_and_fresh_starts_over(
     )
     assert printed.count("cumulative training time (s)") == 1
     assert again == first and (run_dir / "metrics.jsonl").read_text() == metrics
-    assert not (run_dir / "videos").exists()  # nothing was run again
+    # Nothing was trained or rewritten; --videos filmed the finished policy from the
+    # checkpoint: the same episode, frame for frame, as the video written at the end.
+    assert files == {path.name: path.read_bytes() for path in run_dir.iterdir() if path.is_file()}
+    filmed_again = imageio.mimread(video)
+    assert len(filmed_again) == len(filmed_at_the_end) > 5
+    for frame, original in zip(filmed_again, filmed_at_the_end, strict=True):
+        np.testing.assert_array_equal(frame, original)
 
     # A setting is: another experiment in the same folder is refused, naming what changed.
     with pytest.raises(SystemExit, match=r"(?s)settings.takeover_steps.*\(16, 8\).*--fresh"):
