@@ -365,8 +365,21 @@ def collect_demonstrations(runs: list[PlannedRun]) -> None:
 # -- the table -----------------------------------------------------------------------------
 
 
+def _observations(p: dagger.Preset) -> str:
+    if p.obs == "state":
+        return "state observations"
+    crops = f" ({p.crop} x {p.crop} crops)" if p.crop is not None else ""
+    encoder = (
+        "a ResNet-18 with GroupNorm"
+        if p.image_encoder == "resnet18"
+        else f"a GroupNorm CNN of widths {p.image_widths}"
+    )
+    size = f"{p.image_size} x {p.image_size}"
+    return f"the arm camera's {size} image{crops} and agent_pos through {encoder}"
+
+
 def our_setup(preset_name: str, task: str) -> str:
-    p = dagger.PRESETS[preset_name]
+    p = dagger.preset_for(preset_name, task)
     r_max = _r_max(preset_name, task)
     r_min = dagger.resolve_rank(p.r_min, r_max)
     shown = f"r_max/{p.r_min.denominator} = {r_min}" if isinstance(p.r_min, Fraction) else r_min
@@ -375,7 +388,7 @@ def our_setup(preset_name: str, task: str) -> str:
         f"{p.online_iterations} online iterations x {p.online_epochs:g} passes, U-Net "
         f"{p.down_dims} (r_max {r_max}), r_min {shown}, {p.decay} decay"
         f"{f' tau {p.tau}' if p.decay in ('sigmoid', 'exponential') else ''}, batch "
-        f"{p.batch_size}, lr {p.lr:g}, {p.eval_episodes} evaluation episodes, state observations"
+        f"{p.batch_size}, lr {p.lr:g}, {p.eval_episodes} evaluation episodes, {_observations(p)}"
     )
 
 

@@ -94,6 +94,22 @@ def test_cpu_large_scales_the_fractions(reproduce):
     assert names[0][1] == "drift-dagger-r_min=1of32-s1"
 
 
+def test_the_setup_line_describes_each_presets_observations_and_task_sizes(reproduce):
+    """The line above each table says what the learner saw and the sizes of the task's own
+    preset (the paper's microwave runs 75 demonstrations and 35 bootstrapping epochs)."""
+    assert reproduce.our_setup("cpu", "pick_place").endswith(", state observations")
+    pixels = reproduce.our_setup("cpu-pixels", "pick_place")
+    assert pixels.endswith(
+        "the arm camera's 96 x 96 image (84 x 84 crops) and agent_pos through a GroupNorm CNN "
+        "of widths (16, 32)"
+    )
+    assert "state observations" not in pixels
+    microwave = reproduce.our_setup("paper", "microwave")
+    assert microwave.startswith("75 demonstrations, 35 bootstrapping epochs, 100 online")
+    assert microwave.endswith("through a ResNet-18 with GroupNorm")
+    assert reproduce.our_setup("paper", "pick_place").startswith("100 demonstrations, 100 ")
+
+
 def test_bad_arguments_are_refused(reproduce):
     with pytest.raises(SystemExit):
         reproduce.parse_args(["tables-of-contents"])
