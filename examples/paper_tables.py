@@ -18,7 +18,9 @@ MSD, as in the paper, is the mean and standard deviation of the task duration ov
 evaluation episodes, here all final-evaluation episodes of all seeds pooled, once over the
 successful episodes and once over all of them (a failure counted at the step cap it ran to).
 Ratios to HG are ratios of means on the same task and preset; they carry across hardware
-where absolute times do not. A run without a ``summary.json`` (not started, or not finished)
+where absolute times do not. Under every MBT table a machine-speed check gives each row's
+first bootstrapping epoch (the same full-rank step in most rows) and its MBTs relative to it,
+for rows that ran while the shared machine was faster or slower. A run without a ``summary.json`` (not started, or not finished)
 is listed as missing and never averaged in.
 
 This module reads files and writes text only (NumPy, no torch or MuJoCo); which folder holds
@@ -228,17 +230,23 @@ class RunResult:
     summary: dict[str, Any] | None = None
     successes: tuple[bool, ...] = ()  # the final evaluation's episodes
     durations: tuple[int, ...] = ()
+    epoch1_mbt_s: float | None = None  # mean batch time of the first bootstrapping epoch
 
 
-def _final_evaluation(metrics: Path) -> dict[str, Any]:
+def _read_metrics(metrics: Path) -> tuple[dict[str, Any], float | None]:
+    """The last record with a final evaluation, and the first offline epoch's batch time."""
     last: dict[str, Any] = {}
+    epoch1: float | None = None
     with open(metrics) as f:
         for line in f:
             if line.endswith("\n"):
                 record = json.loads(line)
                 if record.get("eval_successes") is not None:
                     last = record
-    return last
+                first = record.get("stage") == "offline" and record.get("epoch") == 1
+                if first and epoch1 is None and record.get("mbt_s") is not None:
+                    epoch1 = float(record["mbt_s"])
+    return last, epoch1
 
 
 def load_run(path: Path, seed: int | None) -> RunResult:
@@ -248,7 +256,7 @@ def load_run(path: Path, seed: int | None) -> RunResult:
         status = "incomplete" if (path / "metrics.jsonl").is_file() else "missing"
         return RunResult(seed, path, status)
     summary = json.loads(summary_path.read_text())
-    final = _final_evaluation(path / "metrics.jsonl")
+    final, epoch1 = _read_metrics(path / "metrics.jsonl")
     return RunResult(
         seed,
         path,
@@ -256,6 +264,7 @@ def load_run(path: Path, seed: int | None) -> RunResult:
         summary,
         tuple(bool(s) for s in final.get("eval_successes", ())),
         tuple(int(d) for d in final.get("eval_durations", ())),
+        epoch1,
     )
 
 
@@ -327,6 +336,20 @@ class RowFigures:
         key = SUMMARY_KEYS[name]
         return Spread.of([r.summary.get(key) for r in self.done if r.summary is not None])
 
+    def epoch1(self) -> Spread:
+        """Mean and sample std over seeds of the first bootstrapping epoch's batch time."""
+        return Spread.of([r.epoch1_mbt_s for r in self.done])
+
+    def per_epoch1(self, name: str) -> Spread:
+        """Mean and sample std over seeds of one figure divided by the run's own epoch 1."""
+        key = SUMMARY_KEYS[name]
+        ratios = []
+        for r in self.done:
+            value = (r.summary or {}).get(key)
+            if value is not None and r.epoch1_mbt_s:
+                ratios.append(value / r.epoch1_mbt_s)
+        return Spread.of(ratios)
+
     def duration(self, which: Literal["success", "all"]) -> Spread:
         """The task duration over the final-evaluation episodes of every seed, pooled."""
         steps = [
@@ -396,6 +419,38 @@ def mbt_table(table: Table, task: str, figures: Sequence[RowFigures]) -> list[st
             cells.append(_paper_with_ratio(paper.get(f"mbt_{stage}"), paper_hg.get(f"mbt_{stage}")))
         lines.append("| " + " | ".join(cells) + " |")
     return lines
+
+
+def speed_table(table: Table, figures: Sequence[RowFigures]) -> list[str]:
+    """Markdown lines: each row's first-epoch batch time and its MBTs relative to it.
+
+    The first bootstrapping epoch reads the machine's speed during each run: in HG, D(L) and
+    D(RR) (every decay and r_min) it is the same full-rank step, so rows run at other times
+    can be compared through it when the machine's speed has drifted between them.
+    """
+    header = [table.first_column, "epoch 1 (ms)", "÷ HG"]
+    header += [f"MBT {stage} ÷ epoch 1" for stage in MBT_STAGES]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    hg = _hg(figures)
+    for f in figures:
+        if f.row.expert:
+            continue
+        ours = f.epoch1()
+        cells = [f.row.label, ours.cell(".1f", 1e3)]
+        cells.append(_ratio(ours, hg.epoch1() if hg is not None else None))
+        cells += [f.per_epoch1(f"mbt_{stage}").cell(".2f") for stage in MBT_STAGES]
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+SPEED_NOTE = (
+    "Machine-speed check: epoch 1 is each run's first bootstrapping epoch (mean batch time, "
+    "mean ± sample std over seeds), the same full-rank step in HG, D(L) and every D(RR) "
+    "variant (D(LR) starts with LoRA adapters of rank r_max, a dearer step). Where epoch 1 "
+    "differs between rows that compute the same step, the machine ran at another speed: "
+    "compare such rows by the MBT ÷ epoch 1 columns (each run's MBT over its own epoch 1), "
+    "not by the absolute times above."
+)
 
 
 def benchmark_table(table: Table, task: str, figures: Sequence[RowFigures]) -> list[str]:
@@ -530,4 +585,6 @@ def render(table: Table, figures_by_task: dict[str, Sequence[RowFigures]], conte
         out += lines
         out += ["", conventions(table.kind), _split_note(figures)]
         out += [note for note in (_launch_note(figures), _missing_note(figures)) if note]
+        if table.kind == "mbt":
+            out += ["", *speed_table(table, figures), "", SPEED_NOTE]
     return "\n".join(out) + "\n"

@@ -186,7 +186,8 @@ def _fake_run(
     (folder / "settings.json").write_text(json.dumps(settings))
     eval_seeds = [200_000 + k for k in range(len(successes))]
     log = MetricsLog(folder / "metrics.jsonl")
-    log.append({"stage": "offline", "epoch": 1, "loss": 1.0})
+    epoch1 = {} if figures.get("epoch1") is None else {"mbt_s": figures["epoch1"]}
+    log.append({"stage": "offline", "epoch": 1, "loss": 1.0, **epoch1})
     final = {"eval_successes": successes, "eval_durations": durations, "eval_split": "test"}
     log.append({"stage": "online", "iteration": 2, **final, "eval_seeds": eval_seeds})
     summary = {
@@ -205,9 +206,12 @@ def _planned(reproduce, argv: list[str]) -> dict:
     return {(r.row.key, r.seed): r for row in planned["pick_place"] for r in row}
 
 
-def _cells(markdown: str, label: str) -> list[str]:
-    (line,) = [line for line in markdown.splitlines() if line.startswith(f"| {label} |")]
-    return [cell.strip() for cell in line.strip("|").split("|")]
+def _cells(markdown: str, label: str, table: int = 0) -> list[str]:
+    """The cells of the row ``label`` in the ``table``-th table of a document (0: the first;
+    the mbt tables' machine-speed check below them is 1)."""
+    lines = [line for line in markdown.splitlines() if line.startswith(f"| {label} |")]
+    assert len(lines) <= 2, lines
+    return [cell.strip() for cell in lines[table].strip("|").split("|")]
 
 
 def test_report_only_renders_the_decay_table_from_a_fake_tree(reproduce, tmp_path, capsys):
@@ -217,14 +221,15 @@ def test_report_only_renders_the_decay_table_from_a_fake_tree(reproduce, tmp_pat
     group = tmp_path / "pick_place-state-smoke"
     assert runs["linear", 1].folder == group / "drift-dagger-decay=linear-s1"
     T, F = True, False
-    for (key, seed), sr, successes, durations, off, on, overall in [
-        (("hg", 0), 1.0, [T, T], [30, 40], 0.100, 0.050, 0.080),
-        (("hg", 1), 0.5, [T, F], [30, 48], 0.120, 0.070, 0.100),
-        (("linear", 0), 0.5, [T, F], [30, 48], 0.090, 0.040, 0.060),
-        (("linear", 1), 0.0, [F, F], [48, 48], 0.110, 0.040, 0.080),
+    for (key, seed), sr, successes, durations, off, on, overall, epoch1 in [
+        (("hg", 0), 1.0, [T, T], [30, 40], 0.100, 0.050, 0.080, 0.100),
+        (("hg", 1), 0.5, [T, F], [30, 48], 0.120, 0.070, 0.100, 0.120),
+        (("linear", 0), 0.5, [T, F], [30, 48], 0.090, 0.040, 0.060, 0.090),
+        (("linear", 1), 0.0, [F, F], [48, 48], 0.110, 0.040, 0.080, 0.130),
     ]:
         run = runs[key, seed]
-        _fake_run(run.folder, run.experiment, sr, successes, durations, off=off, on=on, all=overall)
+        figures = {"off": off, "on": on, "all": overall, "epoch1": epoch1}
+        _fake_run(run.folder, run.experiment, sr, successes, durations, **figures)
     # Cosine: s0 started but did not finish; s1's folder holds another experiment (an older
     # preset): neither is averaged in.
     cosine = runs["cosine", 0].folder
@@ -259,6 +264,24 @@ def test_report_only_renders_the_decay_table_from_a_fake_tree(reproduce, tmp_pat
         "Cosine", "0/2 (s0 incomplete, s1 other experiment)", "missing", "1.0", "missing", "-",
         "0.26 (0.96)", "missing", "-", "0.22 (0.81)", "missing", "-", "0.25 (0.93)",
     ]  # fmt: skip
+    # The machine-speed check: each run's first epoch, and its MBTs over that epoch. HG: epoch
+    # 1 of 100 and 120 ms; offline 100 / 100 and 120 / 120, online 50 / 100 and 70 / 120,
+    # all 80 / 100 and 100 / 120. Linear: epoch 1 of 90 and 130 ms (1.10 of HG's mean);
+    # offline 90 / 90 and 110 / 130, online 40 / 90 and 40 / 130, all 60 / 90 and 80 / 130.
+    assert _cells(markdown, "Function", table=1) == [
+        "Function", "epoch 1 (ms)", "÷ HG",
+        "MBT offline ÷ epoch 1", "MBT online ÷ epoch 1", "MBT all ÷ epoch 1",
+    ]  # fmt: skip
+    assert _cells(markdown, "HG", table=1) == [
+        "HG", "110.0 ± 14.1", "1.00", "1.00 ± 0.00", "0.54 ± 0.06", "0.82 ± 0.02",
+    ]  # fmt: skip
+    assert _cells(markdown, "Linear", table=1) == [
+        "Linear", "110.0 ± 28.3", "1.00", "0.92 ± 0.11", "0.38 ± 0.10", "0.64 ± 0.04",
+    ]  # fmt: skip
+    assert _cells(markdown, "Cosine", table=1) == [
+        "Cosine", "missing", "-", "missing", "missing", "missing",
+    ]  # fmt: skip
+    assert "Machine-speed check: epoch 1 is each run's first bootstrapping epoch" in markdown
     assert "Evaluation: the test seeds 200000-200001 (2 episodes)" in markdown
     assert "sample standard deviation (ddof 1) over the seeds" in markdown
     assert "Cosine: s0 incomplete, s1 other experiment" in markdown
