@@ -425,8 +425,8 @@ def speed_table(table: Table, figures: Sequence[RowFigures]) -> list[str]:
     """Markdown lines: each row's first-epoch batch time and its MBTs relative to it.
 
     The first bootstrapping epoch reads the machine's speed during each run: in HG, D(L) and
-    D(RR) (every decay and r_min) it is the same full-rank step, so rows run at other times
-    can be compared through it when the machine's speed has drifted between them.
+    D(RR) (each decay that starts at r_max, every r_min) it is the same full-rank step, so
+    rows run at other times can be compared through it when the machine's speed drifted.
     """
     header = [table.first_column, "epoch 1 (ms)", "÷ HG"]
     header += [f"MBT {stage} ÷ epoch 1" for stage in MBT_STAGES]
@@ -445,8 +445,9 @@ def speed_table(table: Table, figures: Sequence[RowFigures]) -> list[str]:
 
 SPEED_NOTE = (
     "Machine-speed check: epoch 1 is each run's first bootstrapping epoch (mean batch time, "
-    "mean ± sample std over seeds), the same full-rank step in HG, D(L) and every D(RR) "
-    "variant (D(LR) starts with LoRA adapters of rank r_max, a dearer step). Where epoch 1 "
+    "mean ± sample std over seeds), the same full-rank step in HG, D(L) and D(RR) where its "
+    "schedule starts at r_max (sigmoid tau 0.1 starts below it; D(LR) starts with LoRA "
+    "adapters of rank r_max, a dearer step). Where epoch 1 "
     "differs between rows that compute the same step, the machine ran at another speed: "
     "compare such rows by the MBT ÷ epoch 1 columns (each run's MBT over its own epoch 1), "
     "not by the absolute times above."
