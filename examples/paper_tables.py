@@ -447,10 +447,9 @@ SPEED_NOTE = (
     "Machine-speed check: epoch 1 is each run's first bootstrapping epoch (mean batch time, "
     "mean ± sample std over seeds), the same full-rank step in HG, D(L) and D(RR) where its "
     "schedule starts at r_max (sigmoid tau 0.1 starts below it; D(LR) starts with LoRA "
-    "adapters of rank r_max, a dearer step). Where epoch 1 "
-    "differs between rows that compute the same step, the machine ran at another speed: "
-    "compare such rows by the MBT ÷ epoch 1 columns (each run's MBT over its own epoch 1), "
-    "not by the absolute times above."
+    "adapters of rank r_max, a dearer step). Where epoch 1 differs between rows that "
+    "compute the same step, the machine ran at another speed: compare such rows by the MBT "
+    "÷ epoch 1 columns (each run's MBT over its own epoch 1), not by the absolute times above."
 )
 
 

@@ -266,7 +266,7 @@ def test_report_only_renders_the_decay_table_from_a_fake_tree(reproduce, tmp_pat
     ]  # fmt: skip
     # The machine-speed check: each run's first epoch, and its MBTs over that epoch. HG: epoch
     # 1 of 100 and 120 ms; offline 100 / 100 and 120 / 120, online 50 / 100 and 70 / 120,
-    # all 80 / 100 and 100 / 120. Linear: epoch 1 of 90 and 130 ms (1.10 of HG's mean);
+    # all 80 / 100 and 100 / 120. Linear: epoch 1 of 90 and 130 ms (mean 110, as HG's);
     # offline 90 / 90 and 110 / 130, online 40 / 90 and 40 / 130, all 60 / 90 and 80 / 130.
     assert _cells(markdown, "Function", table=1) == [
         "Function", "epoch 1 (ms)", "÷ HG",
