@@ -209,9 +209,9 @@ def _planned(reproduce, argv: list[str]) -> dict:
 def _cells(markdown: str, label: str, table: int = 0) -> list[str]:
     """The cells of the row ``label`` in the ``table``-th table of a document (0: the first;
     the mbt tables' machine-speed check below them is 1)."""
-    lines = [line for line in markdown.splitlines() if line.startswith(f"| {label} |")]
-    assert len(lines) <= 2, lines
-    return [cell.strip() for cell in lines[table].strip("|").split("|")]
+    tables = [block for block in markdown.split("\n\n") if block.startswith("|")]
+    (line,) = [line for line in tables[table].splitlines() if line.startswith(f"| {label} |")]
+    return [cell.strip() for cell in line.strip("|").split("|")]
 
 
 def test_report_only_renders_the_decay_table_from_a_fake_tree(reproduce, tmp_path, capsys):
