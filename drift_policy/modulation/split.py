@@ -6,25 +6,32 @@ decides is how much of W's top spectral energy becomes trainable; the goal is at
 the exact top-r energy ``sum(sigma_i^2, i <= r)``.
 
 - :func:`split_dense` (the first split, or a plain checkpoint) and :func:`resplit` (a rank
-  change of a factored layer, up or down) run a subspace iteration with k = max(2r, r + 32)
-  columns and a Rayleigh-Ritz step after every power step, until one more step raises the kept
-  energy by less than 5e-5 of it (at most 8 steps). The first split starts from a Gaussian range
-  finder ``W Omega``; a rank change starts from the previous trainable directions (those with
-  the largest ``s`` first), completed by range-finder directions of the frozen part when the
-  new rank needs more directions than the old factors have. Training moves the top subspace
-  away from the old factors (it can lift a frozen direction above a trainable one): measured on
-  randomly initialised U-Nets after 50-200 Adam steps, the old factors with one power step kept
-  only 0.94-0.99 of the exact top-r energy, a split of the trainable part alone 0.99-0.996;
-  iterating until the energy settles keeps more than 0.9999. Each step costs two products with
-  W, ``2 m n k`` multiply-adds.
+  change of a factored layer, up or down) run a subspace iteration on the shorter side with
+  k = max(2r, r + 32) columns and a Rayleigh-Ritz step after every power step, until one more
+  step raises the kept energy by less than 5e-5 of it (at most 8 steps). The first split
+  starts from a Gaussian range finder ``W Omega``; a rank change starts from the previous
+  trainable directions (those with the largest ``s`` first), completed by range-finder
+  directions of the frozen part when the new rank needs more directions than the old factors
+  have. Training moves the top subspace away from the old factors (it can lift a frozen
+  direction above a trainable one): measured on randomly initialised U-Nets after 50-200 Adam
+  steps, the old factors with one power step kept only 0.94-0.99 of the exact top-r energy, a
+  split of the trainable part alone 0.99-0.996; iterating until the energy settles keeps more
+  than 0.9999. Each step costs two products with W, ``2 m n k`` multiply-adds.
 - When the subspace would be more than half of the smaller side (high ranks), or the
   iteration does not converge, the split is exact: the eigendecomposition of the smaller Gram
-  matrix (``min(m, n)^2 max(m, n)`` multiply-adds and an eigendecomposition of that size, the
-  dominant cost at the paper's size; in float32 for a float32 weight whose kept singular
-  values are within a factor 10 of the largest, else in float64), or a full SVD when a
-  division by small singular values would lose accuracy.
+  matrix (built where the decomposition reads it, in blocks of rows: about 0.56 of
+  ``min(m, n)^2 max(m, n)`` multiply-adds at 2048 x 10240; the decomposition of that size is
+  the dominant cost at the paper's size), in float32 for a float32 weight whose kept singular
+  values are within a factor 10 of the largest, else in float64; or a full SVD when a division
+  by small singular values would lose accuracy.
 - :func:`reorthonormalized` (the appendix's re-orthonormalisation) takes the SVD of
   ``U diag(s) Vh`` in its own factors: Cholesky of the r x r Gram matrices, SVD of the core.
+
+Every route computes the factor of the longer side from the weight and the factor of the
+shorter side: ``Vh = diag(1/s) U^T W`` for a wide ``W`` (m <= n), ``U = W Vh^T diag(1/s)`` for
+a tall one. So the new long-side factor is the old trainable part's share plus the frozen
+part's, which is how the optimizer's moment maps (:mod:`drift_policy.optim.transport`) carry
+it without a product along the long side.
 
 Large products run in the weight's dtype (float16/bfloat16 in float32); the small k x k
 problems of the subspace iteration run in float64. The range finder's Gaussian matrix comes
@@ -96,22 +103,49 @@ def _well_conditioned(s: Tensor, dtype: torch.dtype) -> bool:
     return bool(s[-1] >= floor * s[0])
 
 
+#: Rows per block of :func:`_lower_gram`; a side with fewer than twice as many rows takes
+#: one full product.
+_GRAM_BLOCK = 256
+
+
+def _lower_gram(side: Tensor) -> Tensor:
+    """``side @ side.T`` where ``torch.linalg.eigh`` reads it (by default the lower triangle):
+    each block of rows times the rows up to the block's end, so the lower triangle and the
+    diagonal blocks hold the product and the rest above them is zero. For b blocks that is
+    (b + 1) / 2b of the full product's multiply-adds (2048 x 10240, one thread: 0.65-0.77 s
+    against 1.21-1.27 s)."""
+    short = side.shape[0]
+    if short < 2 * _GRAM_BLOCK:
+        return side @ side.t()
+    gram = side.new_zeros(short, short)
+    for start in range(0, short, _GRAM_BLOCK):
+        stop = min(start + _GRAM_BLOCK, short)
+        torch.mm(side[start:stop], side[:stop].t(), out=gram[start:stop, :stop])
+    return gram
+
+
 def _top_from_gram(matrix: Tensor, rank: int) -> tuple[Tensor, Tensor, Tensor, Tensor] | None:
-    """Top triplets from the eigendecomposition of the smaller Gram matrix, and the frozen rest
-    computed from whichever side is cheaper: the exact residual ``W - U diag(s) Vh``, or (when
-    fewer directions are dropped than half the kept ones) the projection onto the dropped
-    eigenvectors, which is the residual only for eigenvectors orthogonal to float64 accuracy."""
+    """Top triplets from the eigendecomposition of the smaller Gram matrix, and the frozen rest:
+    the exact residual ``W - U diag(s) Vh``, or the projection onto the dropped eigenvectors,
+    which is the residual only for eigenvectors orthogonal to float64 accuracy. The projection
+    is taken only when the decomposition runs in float64 anyway (a float64 weight, or kept
+    singular values below the float32 floor) and fewer directions are dropped than half the
+    kept ones: a float64 decomposition costs about as much again as a float32 one (2048 x
+    2048, one thread: 2.7 s against 1.5 s), more than the product it would save."""
     m, n = matrix.shape
     wide = m <= n
     side = matrix if wide else matrix.t()  # (short, long)
     short = side.shape[0]
-    project = 2 * (short - rank) < rank
-    gram = side @ side.t()
-    evals, evecs = _eigh_desc(gram, F64 if project else gram.dtype)
+    gram = _lower_gram(side)
+    evals, evecs = _eigh_desc(gram, gram.dtype)
     s = evals[:rank].sqrt()
-    if not project and gram.dtype != F64 and not bool(s[-1] >= _FLOAT32_EIGH_FLOOR * s[0]):
+    if gram.dtype != F64 and not bool(s[-1] >= _FLOAT32_EIGH_FLOOR * s[0]):
         evals, evecs = _eigh_desc(gram)  # float64: the vectors of small s need the digits
         s = evals[:rank].sqrt()
+        precise = True
+    else:
+        precise = gram.dtype == F64
+    project = precise and 2 * (short - rank) < rank
     if not _well_conditioned(s, matrix.dtype):
         return None
     top = evecs[:, :rank].to(matrix.dtype)
@@ -158,6 +192,12 @@ def _iterate(weight: Tensor, start: Tensor, rank: int) -> tuple[Tensor, Tensor, 
     return None
 
 
+def _oriented(wide: bool, found: tuple[Tensor, Tensor, Tensor]) -> tuple[Tensor, Tensor, Tensor]:
+    """Triplets found in the wide orientation (``W`` or ``W^T``) as triplets of ``W``."""
+    u, s, vh = found
+    return (u, s, vh) if wide else (vh.t(), s, u.t())
+
+
 def _finish(
     weight: Tensor, found: tuple[Tensor, Tensor, Tensor]
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -187,14 +227,16 @@ def split_dense(matrix: Tensor, rank: int) -> tuple[Tensor, Tensor, Tensor, Tens
     with ``frozen = matrix - u diag(s) vh``.
     """
     work = matrix.to(working_dtype(matrix.dtype))
-    m, n = work.shape
-    k = _subspace_size(rank, min(m, n))
-    if 2 * k <= min(m, n):  # a small subspace: the range finder, then subspace iteration
+    wide = work.shape[0] <= work.shape[1]
+    side = work if wide else work.t()  # the iteration's subspace is on the shorter side
+    short, long = side.shape
+    k = _subspace_size(rank, short)
+    if 2 * k <= short:  # a small subspace: the range finder, then subspace iteration
         g = torch.Generator(device=work.device).manual_seed(_SEED)
-        omega = torch.randn(n, k, generator=g, device=work.device, dtype=work.dtype)
-        found = _iterate(work, work @ omega, rank)
+        omega = torch.randn(long, k, generator=g, device=work.device, dtype=work.dtype)
+        found = _iterate(side, side @ omega, rank)
         if found is not None:
-            return _finish(work, found)
+            return _finish(work, _oriented(wide, found))
     return _exact(work, rank)
 
 
@@ -208,18 +250,20 @@ def resplit(
     dtype = working_dtype(u.dtype)
     u, s, vh, frozen = (t.to(dtype) for t in (u, s, vh, frozen))
     weight = torch.addmm(frozen, u * s, vh)
-    m, n = weight.shape
-    k = _subspace_size(rank, min(m, n))
-    if 2 * k <= min(m, n):
+    wide = weight.shape[0] <= weight.shape[1]
+    side, basis, rest = (weight, u, frozen) if wide else (weight.t(), vh.t(), frozen.t())
+    short, long = side.shape
+    k = _subspace_size(rank, short)
+    if 2 * k <= short:
         order = torch.argsort(s, descending=True)[:k]
-        parts = [u[:, order]]
+        parts = [basis[:, order]]
         if k > order.numel():
             g = torch.Generator(device=frozen.device).manual_seed(_SEED)
-            omega = torch.randn(n, k - order.numel(), generator=g, device=u.device, dtype=dtype)
-            parts.append(frozen @ omega)
-        found = _iterate(weight, torch.cat(parts, dim=1), rank)
+            omega = torch.randn(long, k - order.numel(), generator=g, device=u.device, dtype=dtype)
+            parts.append(rest @ omega)
+        found = _iterate(side, torch.cat(parts, dim=1), rank)
         if found is not None:
-            return _finish(weight, found)
+            return _finish(weight, _oriented(wide, found))
     return _exact(weight, rank)
 
 

@@ -6,12 +6,20 @@ A layer's trainable tensors are either the dense weight matrix ``W`` or the fact
     g_U = G Vh^T diag(s),   g_s = diag(U^T G Vh^T),   g_Vh = diag(s) U^T G.
 
 First moments (Adam's ``exp_avg``, SGD's ``momentum_buffer``) are averages of gradients, hence
-linear in ``G``: they are carried by expressing the new factors in the old ones (least squares,
-``Vh'^T ~ Vh^T A`` and ``U' ~ U B``) or, from a dense weight, exactly. From a dense weight to
-factors this is exact; from factors to factors it is exact for directions that were trainable
-before (a rank decrease right after a split); a direction that was frozen before has no
-history and starts at zero. Back to a dense weight, the smallest ``G`` consistent with the
-factor moments is used.
+linear in ``G``: they are carried by expressing the new factors in the old ones
+(``Vh'^T ~ Vh^T A`` and ``U' ~ U B``) or, from a dense weight, exactly. On the shorter side
+(``U`` for a wide weight, m <= n) the coefficients are the least-squares fit. On the longer side
+the new factor is made from the weight (``Vh' = diag(1/s') U'^T W``, see
+:mod:`drift_policy.modulation.split`), and its coefficient is that of the old trainable part
+``T = U diag(s) Vh`` in it: ``T^T U' diag(1/s') = Vh^T A`` with ``A = diag(s) U^T U'
+diag(1/s')``, a product along the short side only (the least-squares fit on the long side cost
+two products of r x n matrices, which at the paper's size were half of a rank change). The
+rest of ``Vh'``, ``F^T U' diag(1/s')`` for the frozen part ``F``, has no history and starts at
+zero. A tall weight (m > n) is the mirror image: ``Vh`` is fitted, ``U`` carried. From a dense
+weight to factors this is exact; from factors to factors it is exact for
+directions that were trainable before (a rank decrease right after a split, a
+re-orthonormalisation); a direction that was frozen before has no history and starts at zero.
+Back to a dense weight, the smallest ``G`` consistent with the factor moments is used.
 
 Second moments (``exp_avg_sq``) are averages of squared gradients; they are carried through the
 same maps with squared coefficients, which is exact when the map only permutes or flips signs
@@ -64,14 +72,14 @@ def _gram_inverse(basis: Tensor) -> Tensor | None:
     return torch.cholesky_inverse(factor) * scale.unsqueeze(0) * scale.unsqueeze(1)  # D C^-1 D
 
 
-def least_squares(basis: Tensor, target: Tensor) -> Tensor:
+def least_squares(basis: Tensor, target: Tensor, cross: Tensor | None = None) -> Tensor:
     """``X`` minimising ``||basis X - target||`` (``pinv(basis) @ target``) for a tall basis
     of full column rank: normal equations when :func:`_gram_inverse` allows, else the SVD
-    pseudo-inverse in float64."""
+    pseudo-inverse in float64. ``cross`` is ``basis.T @ target`` if the caller has it."""
     inverse = _gram_inverse(basis)
     if inverse is None:
         return (torch.linalg.pinv(basis.to(F64)) @ target.to(F64)).to(basis.dtype)
-    return inverse.to(basis.dtype) @ (basis.t() @ target)
+    return inverse.to(basis.dtype) @ (basis.t() @ target if cross is None else cross)
 
 
 def pseudo_inverse(basis: Tensor) -> Tensor:
@@ -95,8 +103,15 @@ class MomentMap:
         if old is not None and new is not None:
             u, s, vh = old
             u2, s2, vh2 = new
-            self.a = least_squares(vh.t(), vh2.t())  # Vh'^T ~ Vh^T A
-            self.b = least_squares(u, u2)  # U' ~ U B
+            inv2 = _safe_inverse(s2)
+            if u.shape[0] <= vh.shape[1]:  # wide: U is the short side
+                cross = u.t() @ u2
+                self.b = least_squares(u, u2, cross)  # U' ~ U B
+                self.a = s.unsqueeze(1) * cross * inv2  # Vh'^T ~ T^T U' / s'
+            else:
+                cross = vh @ vh2.t()
+                self.a = least_squares(vh.t(), vh2.t(), cross)  # Vh'^T ~ Vh^T A
+                self.b = s.unsqueeze(1) * cross * inv2  # U' ~ T Vh'^T / s'
             inv = _safe_inverse(s)
             self.coef_u = inv.unsqueeze(1) * self.a * s2  # g_U' = g_U coef_u
             self.coef_vh = (inv.unsqueeze(1) * self.b * s2).t()  # g_Vh' = coef_vh g_Vh

@@ -150,6 +150,31 @@ def test_float32_gram_route_keeps_factors_orthonormal(decay, orthonormal_atol):
     assert float(((u * s) @ vh).double().square().sum() / exact) >= 0.9999
 
 
+@pytest.mark.parametrize("shape", [(600, 900), (900, 600)])
+def test_gram_route_of_a_large_weight_matches_a_full_svd(shape):
+    """At 512 rows and more the Gram matrix is built in blocks of rows (its lower triangle and
+    diagonal blocks only: what the eigendecomposition reads). The exact route at rank 400 of
+    600 still gives the top triplets, orthonormal factors and the exact residual, wide and
+    tall."""
+    torch.manual_seed(0)
+    m, n = shape
+    k = min(m, n)
+    q1, _ = torch.linalg.qr(torch.randn(m, k, dtype=torch.float64))
+    q2, _ = torch.linalg.qr(torch.randn(n, k, dtype=torch.float64))
+    sv = torch.logspace(0, -3, k, dtype=torch.float64)
+    w = (q1 * sv) @ q2.t()
+    side = w if m <= n else w.t()
+    gram = split._lower_gram(side)
+    assert rel_err(gram.tril(), (side @ side.t()).tril()) < 1e-14
+    rank = 400
+    u, s, vh, frozen = split.split_dense(w, rank)
+    assert rel_err(s, sv[:rank]) < 1e-10
+    eye = torch.eye(rank, dtype=torch.float64)
+    assert torch.allclose(u.t() @ u, eye, atol=1e-8) and torch.allclose(vh @ vh.t(), eye, atol=1e-8)
+    assert rel_err(frozen + (u * s) @ vh, w) < 1e-13
+    assert rel_err((u * s) @ vh, _best_rank(w, rank)) < 1e-8
+
+
 def test_rank_deficient_weights_fall_back_to_a_full_svd():
     w = torch.randn(20, 3, dtype=torch.float64) @ torch.randn(3, 40, dtype=torch.float64)
     for rank in (2, 6):  # subspace iteration, then the Gram route would divide by ~0

@@ -75,10 +75,13 @@ def test_two_groups_new_factors_join_their_layer_group():
     assert [id(p) for p in opt.param_groups[1]["params"]] == [id(p) for p in rest]
 
 
-def _linear_loss_layer(seed=0, dtype=torch.float64):
+def _linear_loss_layer(seed=0, dtype=torch.float64, shape=(6, 9, 3)):
+    """A conv layer (in, out, kernel) and a fixed target: the loss is linear in the weight, so
+    its gradient is known exactly. The default is wide (9 x 18); (12, 20, 1) is tall."""
     torch.manual_seed(seed)
-    layer = dp.modulate(nn.Conv1d(6, 9, 3).to(dtype))
-    target = torch.randn(9, 6, 3, dtype=dtype)
+    c_in, c_out, kernel = shape
+    layer = dp.modulate(nn.Conv1d(c_in, c_out, kernel).to(dtype))
+    target = torch.randn(c_out, c_in, kernel, dtype=dtype)
     return layer, target
 
 
@@ -97,16 +100,18 @@ def _grad_at(layer, target):
     )
 
 
+@pytest.mark.parametrize("shape", [(6, 9, 3), (12, 20, 1)], ids=["wide", "tall"])
 @pytest.mark.parametrize(
     ("dtype", "tol", "floor_tol", "down_tol"),
     [(torch.float64, 1e-10, 1e-12, 1e-8), (torch.float32, 1e-5, 1e-6, 1e-3)],
 )
 def test_adam_first_moments_carried_exactly_dense_to_factors_and_down(
-    dtype, tol, floor_tol, down_tol
+    dtype, tol, floor_tol, down_tol, shape
 ):
     """The maps run in the parameters' dtype (float32 moments of float32 factors: exact to
-    float32 rounding)."""
-    layer, target = _linear_loss_layer(dtype=dtype)
+    float32 rounding). Wide and tall weights: the long side's map differs from the short
+    side's."""
+    layer, target = _linear_loss_layer(dtype=dtype, shape=shape)
     net = nn.Sequential(layer)
     opt = torch.optim.Adam(net.parameters(), lr=1e-14, betas=BETAS)  # weights do not move
     k = 7
