@@ -139,12 +139,11 @@ def _top_from_gram(matrix: Tensor, rank: int) -> tuple[Tensor, Tensor, Tensor, T
     gram = _lower_gram(side)
     evals, evecs = _eigh_desc(gram, gram.dtype)
     s = evals[:rank].sqrt()
-    if gram.dtype != F64 and not bool(s[-1] >= _FLOAT32_EIGH_FLOOR * s[0]):
+    precise = gram.dtype == F64
+    if not precise and not bool(s[-1] >= _FLOAT32_EIGH_FLOOR * s[0]):
         evals, evecs = _eigh_desc(gram)  # float64: the vectors of small s need the digits
         s = evals[:rank].sqrt()
         precise = True
-    else:
-        precise = gram.dtype == F64
     project = precise and 2 * (short - rank) < rank
     if not _well_conditioned(s, matrix.dtype):
         return None
