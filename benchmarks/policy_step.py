@@ -4,6 +4,7 @@
     python benchmarks/policy_step.py --preset unet-256 --rounds 7
     python benchmarks/policy_step.py --preset unet-32 --adam       # Adam implementations
     python benchmarks/policy_step.py --preset unet-32 --profile 64 # op tables of two steps
+    python benchmarks/policy_step.py --preset unet-32 unet-128 --macs  # arithmetic, no timing
 
 A step is what ``DaggerRunner`` times as training: ``zero_grad``, ``DiffusionPolicy.compute_loss``
 (observation encoder, DDPM noising, the U-Net), ``backward``, the optimizer step and the EMA
@@ -18,6 +19,13 @@ Rounds interleave ``plain, A, plain, B, ...`` (see ``bench_timing.py``); one tor
 default, timed by the thread's CPU time. Inference is ``predict_action`` of the EMA policy (what
 the loop acts and evaluates with) for one observation (a rollout) and ten (an evaluation
 wave), and of the modulated policy itself. The goals are issue 13's.
+
+``--macs`` times nothing: it counts the multiply-adds of the modulated layers in one training
+step (forward, input gradient, weight or factor gradients; batch-norm, activations, the
+encoder and the optimizer are left out), plain against the path each layer would take at each
+rank (the rule picks the fewest multiply-adds, ``drift_policy.modulation.paths``). It shows
+what arithmetic alone allows: a step ratio well below the layers' ratio needs plain kernels
+that run less efficiently than ours, one well above it is per-call overhead.
 """
 
 from __future__ import annotations
@@ -34,7 +42,7 @@ import torch
 
 import drift_policy as dp
 from drift_policy.diffusion import EMA, DiffusionPolicy, PolicyConfig
-from drift_policy.modulation import PATH_CHOICES, set_compute_path
+from drift_policy.modulation import PATH_CHOICES, RankModulated, paths, set_compute_path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_timing as bt
@@ -82,6 +90,7 @@ class Args:
     inference: bool = True
     adam: bool = False
     profile: int | None = None
+    macs: bool = False
     path: str = "auto"
     markdown: str | None = None
     seed: int = 0
@@ -278,6 +287,69 @@ def adam_comparison(name: str, args: Args, device: torch.device) -> list[str]:
     return lines
 
 
+def layer_multiply_adds(policy: DiffusionPolicy, batch: dict) -> tuple[int, int, int]:
+    """(plain, modulated, layer calls): multiply-adds of the modulated layers of
+    ``policy.noise_net`` in one training forward and backward at their current ranks, and as
+    plain layers. A layer at full rank counts as plain (it holds a dense weight)."""
+    calls: list[tuple[RankModulated, tuple[int, ...], bool]] = []
+
+    def record(layer: torch.nn.Module, inputs: tuple) -> None:
+        calls.append((layer, tuple(inputs[0].shape), inputs[0].requires_grad))
+
+    layers = [m for m in policy.noise_net.modules() if isinstance(m, RankModulated)]
+    hooks = [layer.register_forward_pre_hook(record) for layer in layers]
+    try:
+        policy.compute_loss(batch, generator=torch.Generator().manual_seed(0))
+    finally:
+        for hook in hooks:
+            hook.remove()
+    plain = modulated = 0
+    for layer, shape, needs_dx in calls:
+        m, n = layer.spec.matrix_shape
+        dense = m * n * layer.spec.positions(shape) * (3 if needs_dx else 2)
+        rank = int(layer.rank)
+        if rank < min(m, n):
+            costs = paths.training_costs(layer.spec, rank, shape, needs_dx)
+            modulated += costs[paths.choose(layer.spec, rank, shape, needs_dx)]
+        else:
+            modulated += dense
+        plain += dense
+    return plain, modulated, len(calls)
+
+
+def multiply_adds(name: str, args: Args, device: torch.device) -> tuple[list[str], dict]:
+    """The modulated layers' multiply-adds per training step at each rank, against plain."""
+    size = PRESETS[name]
+    base = make_policy(size, args.seed, device)
+    batch = make_batch(args.batch, args.seed, device)
+    top, ranks = ranks_of(base, args.divisors)
+    goals = GOALS.get(name, {})
+    lines = [
+        f"### Multiply-adds of the modulated layers: {name}, U-Net {size.down_dims}, batch "
+        f"{args.batch}, r_max = {top}",
+        "",
+        "| rank | calls | plain GMAC | modulated GMAC | ratio | layers at >= 1/2 of their full "
+        "rank | goal for the step |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    results: dict = {}
+    for rank in ranks:
+        policy = copy.deepcopy(base)
+        dp.modulate(policy.noise_net, rank=rank)
+        plain, modulated, calls = layer_multiply_adds(policy, batch)
+        layers = [m for m in policy.noise_net.modules() if isinstance(m, RankModulated)]
+        high = sum(2 * int(m.rank) >= min(m.spec.matrix_shape) for m in layers)
+        divisor = top // rank if top % rank == 0 else None
+        goal = f"<= {goals[divisor]:.2f}" if divisor in goals else ""
+        results[rank] = {"plain": plain, "modulated": modulated, "calls": calls}
+        label = "r_max" if rank == top else f"r_max/{top // rank}" if divisor else str(rank)
+        lines.append(
+            f"| {label} = {rank} | {calls} | {plain / 1e9:.3f} | {modulated / 1e9:.3f} | "
+            f"{modulated / plain:.3f} | {high} of {len(layers)} | {goal} |"
+        )
+    return lines, results
+
+
 def profile_tables(name: str, rank: int, args: Args, device: torch.device) -> list[str]:
     """torch.profiler op tables (self CPU time) of one plain and one modulated step."""
     from torch.profiler import ProfilerActivity, profile
@@ -324,6 +396,10 @@ def main(args: Args) -> dict:
         if args.adam:
             lines += [*adam_comparison(name, args, device), ""]
             continue
+        if args.macs:
+            table, results[name] = multiply_adds(name, args, device)
+            lines += [*table, ""]
+            continue
         table, results[name] = run_preset(name, args, device)
         lines += [*table, ""]
     results["text"] = bt.finish(lines, started, args.markdown)
@@ -349,6 +425,8 @@ def parse(argv: list[str] | None = None) -> Args:
                         help="compare the Adam implementations instead")  # fmt: skip
     parser.add_argument("--profile", type=int, default=None, metavar="RANK",
                         help="print op tables of a plain and a rank-RANK step instead")  # fmt: skip
+    parser.add_argument("--macs", action="store_true",
+                        help="count the layers' multiply-adds instead (no timing)")  # fmt: skip
     parser.add_argument("--path", choices=PATH_CHOICES, default=Args.path,
                         help="force every factored layer to one compute path")  # fmt: skip
     parser.add_argument("--markdown", default=None, help="also write the tables to this file")

@@ -80,6 +80,57 @@ def test_policy_step_goals_and_inference(tmp_path):
     assert "| r = 8 | r_max/8 |" in (tmp_path / "t").read_text()
 
 
+def test_policy_step_multiply_adds_are_what_torch_counts():
+    """The --macs table's counts equal torch's FlopCounterMode on the ops that really run:
+    plain, and each rank on the paths the rule picks (so the rule's costs are the real ones)."""
+    import copy
+
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    import drift_policy as dp
+
+    bench = _load("policy_step")
+    base = bench.make_policy(bench.PRESETS["unet-16"], 0, torch.device("cpu"))
+    batch = bench.make_batch(64, 0, torch.device("cpu"))
+
+    def counted(policy) -> FlopCounterMode:  # the whole step's products and convolutions
+        with FlopCounterMode(display=False) as counter:
+            policy.compute_loss(batch, generator=torch.Generator().manual_seed(0)).backward()
+        return counter
+
+    plain_total = counted(copy.deepcopy(base)).get_total_flops() // 2
+    # The plain layers alone: each Conv1d's forward and backward, counted on its own inputs.
+    inputs = []
+
+    def record(conv, args) -> None:
+        inputs.append((conv, args[0].detach(), args[0].requires_grad))
+
+    convs = [m for m in base.noise_net.modules() if type(m) is torch.nn.Conv1d]
+    hooks = [conv.register_forward_pre_hook(record) for conv in convs]
+    base.compute_loss(batch, generator=torch.Generator().manual_seed(0))
+    for hook in hooks:
+        hook.remove()
+    with FlopCounterMode(display=False) as counter:
+        for conv, x, needs_dx in inputs:
+            conv(x.clone().requires_grad_(needs_dx)).sum().backward()
+    plain_convs = counter.get_total_flops() // 2
+    seen = set()
+    for rank in (64, 32, 8):
+        policy = copy.deepcopy(base)
+        dp.modulate(policy.noise_net, rank=rank)
+        plain, modulated, calls = bench.layer_multiply_adds(policy, batch)
+        assert calls == len(inputs) == 33
+        assert plain == plain_convs
+        # Everything but the modulated layers is the same in both steps.
+        assert counted(policy).get_total_flops() // 2 - plain_total == modulated - plain, rank
+        seen.add(modulated)
+    assert len(seen) == 3  # the ranks differ in arithmetic
+    text = bench.main(bench.Args(preset=("unet-16",), divisors=(1, 8), macs=True))["text"]
+    assert "| r_max = 64 | 33 | 0.216 | 0.216 | 1.000 | 33 of 33 |" in text
+    assert "| r_max/8 = 8 | 33 | 0.216 | 0.182 | 0.844 | 14 of 33 |" in text
+
+
 def test_set_rank_benchmark_keeps_the_energy():
     bench = _load("set_rank")
     res = bench.main(
