@@ -296,8 +296,10 @@ def layer_multiply_adds(policy: DiffusionPolicy, batch: dict) -> tuple[int, int,
     def record(layer: torch.nn.Module, inputs: tuple) -> None:
         calls.append((layer, tuple(inputs[0].shape), inputs[0].requires_grad))
 
-    layers = [m for m in policy.noise_net.modules() if isinstance(m, RankModulated)]
-    hooks = [layer.register_forward_pre_hook(record) for layer in layers]
+    hooks = [
+        layer.register_forward_pre_hook(record)
+        for _, layer in dp.modulated_layers(policy.noise_net)
+    ]
     try:
         policy.compute_loss(batch, generator=torch.Generator().manual_seed(0))
     finally:
@@ -337,7 +339,7 @@ def multiply_adds(name: str, args: Args, device: torch.device) -> tuple[list[str
         policy = copy.deepcopy(base)
         dp.modulate(policy.noise_net, rank=rank)
         plain, modulated, calls = layer_multiply_adds(policy, batch)
-        layers = [m for m in policy.noise_net.modules() if isinstance(m, RankModulated)]
+        layers = [layer for _, layer in dp.modulated_layers(policy.noise_net)]
         high = sum(2 * int(m.rank) >= min(m.spec.matrix_shape) for m in layers)
         divisor = top // rank if top % rank == 0 else None
         goal = f"<= {goals[divisor]:.2f}" if divisor in goals else ""
