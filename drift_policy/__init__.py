@@ -6,6 +6,12 @@ drift_policy.max_rank(model)                   # largest per-layer full rank
 drift_policy.set_rank(model, 256, optimizer=opt)   # re-split; the optimizer follows
 plain = drift_policy.demodulate(model)         # ordinary layers, same outputs
 
+Every function that replaces trainable tensors (``set_rank``, ``reorthonormalize``,
+``inject_lora``, ``set_lora_rank``, ``merge_lora``) takes ``optimizer=`` (an optimizer to
+rebind, or None for "no optimizer holds these parameters") and returns the
+:class:`Replacement` records of the changed layers; ``modulate`` and ``demodulate`` return the
+model.
+
 Data-parallel training across rank changes: :mod:`drift_policy.distributed`.
 """
 
@@ -17,7 +23,8 @@ except ImportError as error:  # the environments half of the distribution works 
         'pip install "drift-mvs[policy]"'
     ) from error
 
-from drift_policy.adapted import Replacement, Resplit
+from drift_policy.adapted import Replacement
+from drift_policy.ema import EMA
 from drift_policy.exceptions import (
     AlreadyModulatedError,
     DriftPolicyError,
@@ -46,9 +53,10 @@ from drift_policy.modulation import (
 from drift_policy.optim import rebind_optimizer
 from drift_policy.schedules import RankSchedule, RankScheduler
 
-__version__ = "0.2.0"
+__version__ = "0.3.0"
 
 __all__ = [
+    "EMA",
     "AlreadyModulatedError",
     "DriftPolicyError",
     "DriftPolicyWarning",
@@ -62,7 +70,6 @@ __all__ = [
     "RankSchedule",
     "RankScheduler",
     "Replacement",
-    "Resplit",
     "ScheduleError",
     "StaleWrapperError",
     "UnsupportedLayerError",

@@ -22,12 +22,21 @@ process.
     scheduler.step()
     ddp = distributed.rewrap(ddp)        # a fresh wrapper only if the trainable tensors changed
 
-Every call here takes a DDP wrapper or a plain module (it then acts on the module and returns
-it), so one training loop serves one process and many. A wrapper made by :func:`wrap` checks
-before each forward that its registered parameters are still the module's trainable ones and
-raises :class:`~drift_policy.StaleWrapperError` otherwise. A wrapper made elsewhere (your own
-``DistributedDataParallel(...)``, a launcher's) works too when you pass ``wrap_fn``, the
-function that wraps a module the way you do (``lambda m: DistributedDataParallel(m, ...)``).
+Each change here (:func:`set_rank`, :func:`reorthonormalize`, :func:`inject_lora`,
+:func:`set_lora_rank`, :func:`merge_lora`) only re-wraps: it calls the library function of the
+same name on the wrapped module with the same arguments, ``optimizer=`` included (so the
+optimizer is rebound, and the ``optimizer=None`` / left-out rule holds, exactly as in one
+process), then :func:`rewrap`. Each returns the module to train with from now on: the fresh
+wrapper (or the same one if nothing it registered changed). The library function's
+:class:`~drift_policy.Replacement` records are not returned: with ``optimizer=`` they are not
+needed. Every call takes a DDP wrapper or a plain module (it then acts on the module and
+returns it), so one training loop serves one process and many.
+
+A wrapper made by :func:`wrap` checks before each forward that its registered parameters are
+still the module's trainable ones and raises :class:`~drift_policy.StaleWrapperError`
+otherwise. A wrapper made elsewhere (your own ``DistributedDataParallel(...)``, a launcher's)
+works too when you pass ``wrap_fn``, the function that wraps a module the way you do
+(``lambda m: DistributedDataParallel(m, ...)``).
 
 The wrapper's construction synchronises (collective calls: a shape check and a broadcast of
 the parameters and buffers from process 0), so every process must make the same changes in
@@ -44,16 +53,13 @@ import torch
 from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 
-from drift_policy import (
-    Replacement,
-    StaleWrapperError,
-    lora_layers,
-    rebind_optimizer,
-)
-from drift_policy import inject_lora as _inject_lora
-from drift_policy import merge_lora as _merge_lora
-from drift_policy import set_lora_rank as _set_lora_rank
-from drift_policy import set_rank as _set_rank
+from drift_policy.exceptions import StaleWrapperError
+from drift_policy.lora import inject_lora as dp_inject_lora
+from drift_policy.lora import merge_lora as dp_merge_lora
+from drift_policy.lora import set_lora_rank as dp_set_lora_rank
+from drift_policy.modulation import reorthonormalize as dp_reorthonormalize
+from drift_policy.modulation import set_rank as dp_set_rank
+from drift_policy.optim import NOT_GIVEN, MomentPolicy, OptimizerArg
 
 WrapFn = Callable[[nn.Module], nn.Module]
 
@@ -153,25 +159,44 @@ def rewrap(model: nn.Module, wrap_fn: WrapFn | None = None, force: bool = False)
     return _adopt(factory(model.module), factory)
 
 
+def _apply(
+    model: nn.Module, wrap_fn: WrapFn | None, change: Callable[..., Any], *args: Any, **kwargs: Any
+) -> nn.Module:
+    """``change(module, *args, **kwargs)`` on the wrapped module, then :func:`rewrap` (its
+    settings are checked before anything changes)."""
+    factory = _factory(model, wrap_fn, change.__name__)
+    change(unwrap(model), *args, **kwargs)
+    return rewrap(model, factory)
+
+
 def set_rank(
     model: nn.Module,
     rank: int,
-    optimizer: torch.optim.Optimizer | None = None,
-    moments: str = "project",
+    optimizer: OptimizerArg = NOT_GIVEN,
+    moments: MomentPolicy = "project",
     force: bool = False,
     wrap_fn: WrapFn | None = None,
 ) -> nn.Module:
-    """:func:`drift_policy.set_rank` on the wrapped module, then :func:`rewrap`; returns
-    the wrapper to train with from now on."""
-    factory = _factory(model, wrap_fn, "set_rank")
-    _set_rank(unwrap(model), rank, optimizer=optimizer, moments=moments, force=force)  # type: ignore[arg-type]
-    return rewrap(model, factory)
+    """:func:`drift_policy.set_rank` on the wrapped module, then :func:`rewrap`."""
+    return _apply(
+        model, wrap_fn, dp_set_rank, rank, optimizer=optimizer, moments=moments, force=force
+    )
+
+
+def reorthonormalize(
+    model: nn.Module,
+    optimizer: OptimizerArg = NOT_GIVEN,
+    moments: MomentPolicy = "project",
+    wrap_fn: WrapFn | None = None,
+) -> nn.Module:
+    """:func:`drift_policy.reorthonormalize` on the wrapped module, then :func:`rewrap`."""
+    return _apply(model, wrap_fn, dp_reorthonormalize, optimizer=optimizer, moments=moments)
 
 
 def set_lora_rank(
     model: nn.Module,
     rank: int,
-    optimizer: torch.optim.Optimizer | None = None,
+    optimizer: OptimizerArg = NOT_GIVEN,
     generator: torch.Generator | None = None,
     wrap_fn: WrapFn | None = None,
 ) -> nn.Module:
@@ -179,9 +204,7 @@ def set_lora_rank(
     then :func:`rewrap`. Without ``generator`` the fresh ``down`` factors come from torch's
     global generator: seed it alike on every process (the new wrapper broadcasts process 0's
     values anyway)."""
-    factory = _factory(model, wrap_fn, "set_lora_rank")
-    _set_lora_rank(unwrap(model), rank, optimizer, generator)
-    return rewrap(model, factory)
+    return _apply(model, wrap_fn, dp_set_lora_rank, rank, optimizer=optimizer, generator=generator)
 
 
 def inject_lora(
@@ -192,64 +215,28 @@ def inject_lora(
     exclude: Sequence[str] = (),
     train_bias: bool = True,
     generator: torch.Generator | None = None,
-    optimizer: torch.optim.Optimizer | None = None,
+    optimizer: OptimizerArg = NOT_GIVEN,
     wrap_fn: WrapFn | None = None,
 ) -> nn.Module:
-    """:func:`drift_policy.inject_lora` on the wrapped module, then :func:`rewrap`.
-
-    With ``optimizer``, each adapted layer's plain weight leaves it and the layer's ``up``
-    and ``down`` take its place in its param group, with fresh state (the bias stays, with
-    its state): what the paper's D(L) does at the switch to online adaptation.
-    """
-    factory = _factory(model, wrap_fn, "inject_lora")
-    module = unwrap(model)
-    before = {n: m.weight for n, m in module.named_modules() if isinstance(m, tuple(layers))}
-    _inject_lora(module, rank, alpha, layers, exclude, train_bias, generator)
-    if optimizer is not None:
-        changes = [
-            Replacement(
-                layer,
-                name,
-                layer.max_rank,
-                layer.current_rank,
-                {"weight": before[name]},
-                layer.trainable_tensors(),
-            )
-            for name, layer in lora_layers(module)
-            if name in before
-        ]
-        rebind_optimizer(optimizer, changes, moments="reset")
-    return rewrap(model, factory)
+    """:func:`drift_policy.inject_lora` on the wrapped module, then :func:`rewrap`."""
+    return _apply(
+        model,
+        wrap_fn,
+        dp_inject_lora,
+        rank,
+        alpha=alpha,
+        layers=layers,
+        exclude=exclude,
+        train_bias=train_bias,
+        generator=generator,
+        optimizer=optimizer,
+    )
 
 
 def merge_lora(
     model: nn.Module,
-    optimizer: torch.optim.Optimizer | None = None,
+    optimizer: OptimizerArg = NOT_GIVEN,
     wrap_fn: WrapFn | None = None,
 ) -> nn.Module:
-    """:func:`drift_policy.merge_lora` on the wrapped module, then :func:`rewrap`.
-
-    With ``optimizer``, each layer's ``up`` and ``down`` leave it and the merged plain weight
-    (trainable again) takes their place, with fresh state.
-    """
-    factory = _factory(model, wrap_fn, "merge_lora")
-    module = unwrap(model)
-    found = lora_layers(module)
-    old = {name: (layer, layer.trainable_tensors()) for name, layer in found}
-    _merge_lora(module)
-    if optimizer is not None:
-        plain = dict(module.named_modules())
-        changes = [
-            Replacement(
-                layer,
-                name,
-                layer.current_rank,
-                layer.max_rank,
-                tensors,
-                {"weight": plain[name].weight},
-            )
-            for name, (layer, tensors) in old.items()
-            if name in plain
-        ]
-        rebind_optimizer(optimizer, changes, moments="reset")
-    return rewrap(model, factory)
+    """:func:`drift_policy.merge_lora` on the wrapped module, then :func:`rewrap`."""
+    return _apply(model, wrap_fn, dp_merge_lora, optimizer=optimizer)

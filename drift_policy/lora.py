@@ -14,6 +14,14 @@ Changing the rank means merging the adapters into the base and injecting fresh o
 (:func:`set_lora_rank`): the new adapters are freshly initialised, which is what the paper
 blames for D(LR)'s instability. Rank modulation (:func:`drift_policy.modulate`) is the default
 method of this package; LoRA exists to compare against.
+
+:func:`inject_lora`, :func:`set_lora_rank` and :func:`merge_lora` follow the conventions of
+:func:`drift_policy.set_rank` (see :mod:`drift_policy.modulation.modulate`): each takes
+``optimizer=``, rebinds it through :func:`drift_policy.rebind_optimizer` (the replaced tensors
+leave their param group, the new ones take their place, with fresh state: a new adapter or a
+merged weight has no gradient history) and returns the :class:`~drift_policy.Replacement`
+records of the changed layers. The model is changed in place; when ``model`` itself is the
+only layer replaced, the record's ``layer`` is the module that replaces it.
 """
 
 from __future__ import annotations
@@ -29,7 +37,8 @@ from drift_policy.adapted.layer import AdaptedLayer, Replacement, check_rank
 from drift_policy.adapted.select import replace_modules, select_targets
 from drift_policy.adapted.spec import LayerSpec
 from drift_policy.exceptions import InvalidRankError, NoModulatedLayerError
-from drift_policy.optim import rebind_optimizer
+from drift_policy.optim import NOT_GIVEN, OptimizerArg, check_optimizer
+from drift_policy.optim.rebind import optimizer_given, rebind_or_warn
 
 
 class LoRALayer(AdaptedLayer):
@@ -134,6 +143,12 @@ def lora_layers(model: nn.Module) -> list[tuple[str, LoRALayer]]:
     return [(n, m) for n, m in model.named_modules() if isinstance(m, LoRALayer)]
 
 
+def _check(optimizer: OptimizerArg) -> None:
+    """Refuse a bad ``optimizer=`` before anything changes."""
+    if optimizer_given(optimizer):
+        check_optimizer(optimizer, "reset")
+
+
 def inject_lora(
     model: nn.Module,
     rank: int,
@@ -142,14 +157,25 @@ def inject_lora(
     exclude: Sequence[str] = (),
     train_bias: bool = True,
     generator: torch.Generator | None = None,
-) -> nn.Module:
+    optimizer: OptimizerArg = NOT_GIVEN,
+) -> list[Replacement]:
     """Freeze every matching layer and give it a LoRA adapter of ``min(rank, its maximum)``,
-    in place. Same selection rules as :func:`drift_policy.modulate`; outputs are unchanged."""
+    in place. Same selection rules as :func:`drift_policy.modulate`; outputs are unchanged.
+
+    With ``optimizer``, each adapted layer's plain weight leaves it and the layer's ``up`` and
+    ``down`` take its place in its param group, with fresh state (the bias stays, with its
+    state): what the paper's D(L) does at the switch to online adaptation. Injecting before
+    the optimizer is built is the usual order, so leaving ``optimizer`` out does not warn.
+    Returns one :class:`~drift_policy.Replacement` per adapted layer (``{"weight"}`` replaced
+    by ``{"up", "down"}``).
+    """
     targets = select_targets(model, layers, exclude, caller="inject_lora")
     value = check_rank(rank, "inject_lora")
     top = max(LayerSpec.from_layer(m, n).max_rank for n, m in targets.values())
     if value > top:
         raise InvalidRankError(f"inject_lora: rank {value} is above the largest layer rank {top}")
+    _check(optimizer)
+    weights = {key: m.weight for key, (_, m) in targets.items()}
     wrapped = {
         key: LoRALayer(
             m,
@@ -161,7 +187,20 @@ def inject_lora(
         )
         for key, (n, m) in targets.items()
     }
-    return replace_modules(model, dict(wrapped))
+    replace_modules(model, dict(wrapped))
+    changes = [
+        Replacement(
+            layer,
+            layer.module_name,
+            layer.max_rank,
+            layer.current_rank,
+            {"weight": weights[key]},
+            layer.trainable_tensors(),
+        )
+        for key, layer in wrapped.items()
+    ]
+    rebind_or_warn(optimizer, changes, "reset", "inject_lora", [], warn=False, stacklevel=2)
+    return changes
 
 
 def _require(model: nn.Module, caller: str) -> list[tuple[str, LoRALayer]]:
@@ -171,16 +210,38 @@ def _require(model: nn.Module, caller: str) -> list[tuple[str, LoRALayer]]:
     return found
 
 
-def merge_lora(model: nn.Module) -> nn.Module:
-    """Replace every LoRA layer by an ordinary layer with the merged weight (in place)."""
+def merge_lora(model: nn.Module, optimizer: OptimizerArg = NOT_GIVEN) -> list[Replacement]:
+    """Replace every LoRA layer by an ordinary layer with the merged weight (in place).
+
+    With ``optimizer``, each layer's ``up`` and ``down`` leave it and the merged plain weight
+    (trainable again) takes their place, with fresh state. Merging is usually the end of
+    training, so leaving ``optimizer`` out does not warn. Returns one
+    :class:`~drift_policy.Replacement` per merged layer (``{"up", "down"}`` replaced by
+    ``{"weight"}``; its ``layer`` is the new plain layer).
+    """
     found = _require(model, "merge_lora")
-    return replace_modules(model, {id(layer): layer.to_plain() for _, layer in found})
+    _check(optimizer)
+    plain = {id(layer): layer.to_plain() for _, layer in found}
+    replace_modules(model, plain)
+    changes = [
+        Replacement(
+            plain[id(layer)],
+            name,
+            layer.current_rank,
+            layer.max_rank,
+            layer.trainable_tensors(),
+            {"weight": plain[id(layer)].weight},
+        )
+        for name, layer in found
+    ]
+    rebind_or_warn(optimizer, changes, "reset", "merge_lora", [], warn=False, stacklevel=2)
+    return changes
 
 
 def set_lora_rank(
     model: nn.Module,
     rank: int,
-    optimizer: torch.optim.Optimizer | None = None,
+    optimizer: OptimizerArg = NOT_GIVEN,
     generator: torch.Generator | None = None,
 ) -> list[Replacement]:
     """Merge the adapter of every layer whose rank ``min(rank, its maximum)`` differs from its
@@ -190,13 +251,16 @@ def set_lora_rank(
 
     The output is unchanged (the fresh ``up`` is zero). With ``optimizer`` the new adapters
     replace the old ones in their param groups with fresh (reset) state: a fresh adapter has
-    no gradient history. Returns the re-injected layers.
+    no gradient history. ``optimizer=None`` says none holds the model's parameters; left out,
+    re-injecting trainable adapters warns once per model, as :func:`drift_policy.set_rank`
+    does. Returns the re-injected layers' :class:`~drift_policy.Replacement` records.
     """
     found = _require(model, "set_lora_rank")
     value = check_rank(rank, "set_lora_rank")
     top = max(layer.max_rank for _, layer in found)
     if value > top:
         raise InvalidRankError(f"set_lora_rank: rank {value} is above the largest layer rank {top}")
+    _check(optimizer)
     changes = []
     for name, layer in found:
         if min(value, layer.max_rank) == layer.current_rank:
@@ -208,6 +272,6 @@ def set_lora_rank(
         changes.append(
             Replacement(layer, name, old_rank, layer.current_rank, old, layer.trainable_tensors())
         )
-    if optimizer is not None:
-        rebind_optimizer(optimizer, changes, moments="reset")
+    layers = [layer for _, layer in found]
+    rebind_or_warn(optimizer, changes, "reset", "set_lora_rank", layers, warn=True, stacklevel=2)
     return changes

@@ -23,12 +23,12 @@ import dataclasses
 import math
 from typing import Literal
 
-import torch
 from torch import nn
 
 from drift_policy.exceptions import ScheduleError
 from drift_policy.lora import lora_layers, set_lora_rank
 from drift_policy.modulation.modulate import max_rank, set_rank
+from drift_policy.optim import NOT_GIVEN, OptimizerArg
 
 DecayName = Literal["linear", "cosine", "sigmoid", "exponential"]
 DECAYS: tuple[str, ...] = ("linear", "cosine", "sigmoid", "exponential")
@@ -136,7 +136,7 @@ class RankScheduler:
         self,
         model: nn.Module,
         schedule: RankSchedule,
-        optimizer: torch.optim.Optimizer | None = None,
+        optimizer: OptimizerArg = NOT_GIVEN,
         method: Literal["modulation", "lora"] = "modulation",
         moments: Literal["project", "reset"] = "project",
     ) -> None:

@@ -2,7 +2,7 @@
 the base class of adapted layers, the record of replaced tensors, frozen-weight layer calls, and
 the selection of the layers to adapt. A leaf of the package: it imports neither adapter."""
 
-from drift_policy.adapted.layer import AdaptedLayer, Replacement, Resplit, check_rank
+from drift_policy.adapted.layer import AdaptedLayer, Replacement, check_rank
 from drift_policy.adapted.select import replace_modules, select_targets
 from drift_policy.adapted.spec import SUPPORTED_TYPES, LayerSpec
 
@@ -11,7 +11,6 @@ __all__ = [
     "AdaptedLayer",
     "LayerSpec",
     "Replacement",
-    "Resplit",
     "check_rank",
     "replace_modules",
     "select_targets",

@@ -3,11 +3,15 @@
 from __future__ import annotations
 
 import dataclasses
+from typing import TYPE_CHECKING
 
 from torch import Tensor, nn
 
 from drift_policy.adapted.spec import LayerSpec
 from drift_policy.exceptions import InvalidRankError
+
+if TYPE_CHECKING:  # a leaf of the package: no import of either adapter at run time
+    from drift_policy.modulation.rank_change import RankChange
 
 
 def check_rank(rank: object, where: str) -> int:
@@ -25,9 +29,14 @@ class Replacement:
     """Which trainable tensors of one layer a change replaced, and by what.
 
     A rank change (``u``, ``s``, ``vh`` or ``weight`` before and after), a re-orthonormalisation,
-    a LoRA injection (``{"weight"}`` replaced by ``{"up", "down"}``) or a LoRA re-injection.
-    ``old`` and ``new`` map parameter names to the tensors; the old tensors keep their values,
-    so :func:`drift_policy.rebind_optimizer` can carry optimizer state over.
+    a LoRA injection (``{"weight"}`` replaced by ``{"up", "down"}``), re-injection or merge
+    (``{"up", "down"}`` replaced by ``{"weight"}``). ``layer`` is the module that holds the new
+    tensors (after an injection the LoRA layer, after a merge the plain layer). ``old`` and
+    ``new`` map parameter names to the tensors; the old tensors keep their values, so
+    :func:`drift_policy.rebind_optimizer` can carry optimizer state over. ``rank_change`` is the
+    :class:`~drift_policy.modulation.rank_change.RankChange` of a rank-modulated layer, whose
+    maps carry the moments (``moments="project"``); LoRA changes have none (their adapters
+    start fresh).
     """
 
     layer: nn.Module
@@ -36,6 +45,7 @@ class Replacement:
     new_rank: int
     old: dict[str, nn.Parameter]
     new: dict[str, nn.Parameter]
+    rank_change: RankChange | None = None
 
     def __repr__(self) -> str:
         """One line with the layer's name, the ranks and the tensors' names and shapes: the
@@ -49,10 +59,6 @@ class Replacement:
             f"Replacement({self.name!r}, rank {self.old_rank} -> {self.new_rank}: "
             f"{tensors(self.old)} -> {tensors(self.new)})"
         )
-
-
-#: The name this record had before it also described LoRA injections.
-Resplit = Replacement
 
 
 class AdaptedLayer(nn.Module):

@@ -10,7 +10,7 @@ The modules, from the driver down:
 
 - :mod:`~drift_policy.dagger.loop`: :class:`DaggerRunner`, the two phases and their records;
 - :mod:`~drift_policy.dagger.config`: :class:`DaggerConfig`, every field checked;
-- :mod:`~drift_policy.dagger.training`: the trainer (optimizer, EMA, scheduler, clock) over
+- :mod:`~drift_policy.dagger.training`: the trainer (optimizer, EMA, scheduler) over
   :mod:`~drift_policy.dagger.adapters` (one plan per kind of adapter) and
   :mod:`~drift_policy.dagger.optimizer` (the optimizer and its parameter order);
 - :mod:`~drift_policy.dagger.state` and :mod:`~drift_policy.dagger.resume`: the run's

@@ -33,7 +33,6 @@ from torch import nn
 from drift_policy import (
     RankSchedule,
     RankScheduler,
-    distributed,
     inject_lora,
     lora_layers,
     max_rank,
@@ -149,7 +148,7 @@ class LoRAAtSwitch(AdapterPlan):
     def to_online(self, module: nn.Module, optimizer: torch.optim.Optimizer) -> Structure | None:
         r_min = self.config.r_min
         # The plain weights leave the optimizer, the adapters enter it with fresh state.
-        distributed.inject_lora(module, r_min, alpha=self.config.lora_alpha, optimizer=optimizer)
+        inject_lora(module, r_min, alpha=self.config.lora_alpha, optimizer=optimizer)
         return Structure("lora", r_min)
 
     def rank(self, module: nn.Module) -> int:
@@ -175,7 +174,7 @@ class LoRAScheduled(LoRAAtSwitch):
 
     def to_online(self, module: nn.Module, optimizer: torch.optim.Optimizer) -> Structure | None:
         if not self.scheduled:
-            set_lora_rank(module, self.config.r_min, optimizer)
+            set_lora_rank(module, self.config.r_min, optimizer=optimizer)
         return None
 
 

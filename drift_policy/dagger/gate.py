@@ -16,7 +16,7 @@ norm ``n`` an offset ``d`` perpendicular to them moves the similarity by only ab
 ``d**2 / (2 n**2)``. With absolute targets (as in the MVS action spaces) both vectors point
 at nearly the same place in the workspace whatever either policy wants to do next, so the
 angle says little; the distance between the targets is what measures disagreement there. The
-README's DRIFT-DAgger section has the measured numbers behind the defaults of the examples.
+docs/dagger.md ("The gate") says why the examples use these defaults.
 
 ``reference`` (optional, e.g. the current measured pose in the action's layout) turns both
 tests into tests on the two proposed *motions* ``action - reference``: the similarity then

@@ -60,7 +60,7 @@ from tqdm import tqdm
 from drift_policy.dagger import resume, seeds
 from drift_policy.dagger.config import DaggerConfig
 from drift_policy.dagger.evaluation import evaluate_waves
-from drift_policy.dagger.metrics import MetricsLog, duration_fields, summarize
+from drift_policy.dagger.metrics import MetricsLog, UnitFigures, duration_fields, summarize
 from drift_policy.dagger.rollout import Actor, Expert, RolloutConfig, run_rollout
 from drift_policy.dagger.state import RunState
 from drift_policy.dagger.store import EpisodeSource, EpisodeStore, RolloutEpisode, read_episode
@@ -72,15 +72,48 @@ METRICS = "metrics.jsonl"
 SUMMARY = "summary.json"
 
 
-def _session(world: World) -> dict[str, Any]:
-    """The machine a run (or a resumed part of it) trains on (process 0's)."""
+#: What the loop records of every part of a run in the summary's ``sessions``.
+SESSION_FIELDS = ("torch_threads", "cpus", "loadavg_at_start", "world_size", "backend")
+
+
+def _session(world: World, provenance: Mapping[str, Any]) -> dict[str, Any]:
+    """The machine a run (or a resumed part of it) trains on (process 0's), and what the
+    application said about it."""
     return {
         "torch_threads": torch.get_num_threads(),
         "cpus": sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
         "loadavg_at_start": list(os.getloadavg()),
         "world_size": world.size,
         "backend": world.backend,
+        **provenance,
     }
+
+
+def _check_provenance(provenance: Mapping[str, Any] | None) -> dict[str, Any]:
+    """A copy of ``provenance`` as JSON values (as the summary will hold them), its keys
+    strings that do not shadow the loop's own session fields; a clear error otherwise."""
+    if provenance is None:
+        return {}
+    if not isinstance(provenance, Mapping):
+        raise TypeError(
+            f"DaggerRunner: provenance must be a mapping, got {type(provenance).__name__}"
+        )
+    values = dict(provenance)
+    bad_keys = [k for k in values if not isinstance(k, str)]
+    if bad_keys:
+        raise ValueError(f"DaggerRunner: provenance keys must be strings, got {bad_keys!r}")
+    taken = sorted(set(values) & set(SESSION_FIELDS))
+    if taken:
+        raise ValueError(
+            f"DaggerRunner: provenance keys {taken} are the loop's own session fields "
+            f"{list(SESSION_FIELDS)}; name them otherwise"
+        )
+    try:
+        return json.loads(json.dumps(values, allow_nan=False))
+    except (TypeError, ValueError) as error:
+        raise ValueError(
+            f"DaggerRunner: provenance must hold JSON values (it goes into summary.json): {error}"
+        ) from None
 
 
 class DaggerRunner:
@@ -107,6 +140,10 @@ class DaggerRunner:
         log: where to say what the run is doing (resuming, evaluating); None: silent.
         world: the processes of the run (several: data-parallel training, see the module
             docstring); None: this process alone. Only process 0 shows progress and logs.
+        provenance: what the application records about this part of the run (git commit,
+            uncommitted changes, package versions, CPU model, ...): JSON values, merged
+            into its entry of the summary's ``sessions`` beside the loop's own
+            :data:`SESSION_FIELDS`. A resumed part records its own.
     """
 
     def __init__(
@@ -124,7 +161,9 @@ class DaggerRunner:
         progress: bool = True,
         log: Callable[[str], None] | None = None,
         world: World | None = None,
+        provenance: Mapping[str, Any] | None = None,
     ) -> None:
+        self.provenance = _check_provenance(provenance)
         self.config = config
         self.world = World.single() if world is None else world
         self.device = self.world.device(config.device)
@@ -171,7 +210,7 @@ class DaggerRunner:
         saved = resume.load(self.run_dir / resume.CHECKPOINT)
         self.state = self._fresh_start() if saved is None else self._resume(saved)
         self.state.labels_offline = labels_offline
-        self.state.sessions.append(_session(self.world))
+        self.state.sessions.append(_session(self.world, self.provenance))
         try:
             self._offline_phase(self.state)
             self._online_phase(self.state)
@@ -225,6 +264,8 @@ class DaggerRunner:
         resume.check_config(saved["config"], self.config.to_dict(), self.run_dir)
         resume.check_world_size(saved, self.world.size, self.run_dir)
         state = RunState.from_dict(saved["state"])
+        if "ct_s" not in saved["state"]:  # written before the run state held the time
+            state.ct_s = float(saved["trainer"]["clock_total"])
         self.trainer.restore(state.structure, saved["trainer"])
         if "train_generators" in saved:  # every process's own noise stream
             self.trainer.set_process_generator_state(saved["train_generators"][self.world.rank])
@@ -252,6 +293,13 @@ class DaggerRunner:
         }
         resume.save_atomically(contents, self.run_dir / resume.CHECKPOINT)
 
+    def _account(self, state: RunState, unit: UnitFigures) -> UnitFigures:
+        """The unit's figures over every process (one collective), added to the run's
+        cumulative training time."""
+        unit = unit.over(self.world)
+        state.ct_s += unit.ct_s
+        return unit
+
     def _commit(self, state: RunState, record: dict[str, Any]) -> None:
         """Append the unit's metrics line (with the running totals), then checkpoint
         (process 0 writes both; every process calls this)."""
@@ -259,7 +307,7 @@ class DaggerRunner:
             algo=self.config.algo,
             rank=self.rank(),
             trainable=self.trainer.trainable(),
-            ct_s=self.trainer.clock.total,
+            ct_s=state.ct_s,
             labels_offline=state.labels_offline,
             labels_online=state.labels_online,
             windows=len(self.sampler),
@@ -317,14 +365,21 @@ class DaggerRunner:
         )
         for epoch in range(state.epochs_done + 1, cfg.offline_epochs + 1):
             rank_trained = self.rank()
-            self.trainer.train(self.sampler, 1.0)
-            self.trainer.end_epoch()
+            unit = self.trainer.train(self.sampler, 1.0)
+            unit = unit.plus_change(self.trainer.end_epoch().seconds)
             last = epoch == cfg.offline_epochs
             if last:
-                state.structure = self.trainer.to_online() or state.structure
-            stats = self.trainer.unit_stats()
-            record = {"stage": "offline", "epoch": epoch, "rank_trained": rank_trained, **stats}
-            bar.set_postfix(loss=f"{stats['loss']:.4f}", rank=self.rank(), refresh=False)
+                switch = self.trainer.to_online()
+                state.structure = switch.structure or state.structure
+                unit = unit.plus_change(switch.seconds)
+            unit = self._account(state, unit)
+            record = {
+                "stage": "offline",
+                "epoch": epoch,
+                "rank_trained": rank_trained,
+                **unit.record(),
+            }
+            bar.set_postfix(loss=f"{unit.loss:.4f}", rank=self.rank(), refresh=False)
             if last and cfg.eval_after_offline:
                 record.update(self._evaluate())
             state.epochs_done = epoch
@@ -350,13 +405,12 @@ class DaggerRunner:
             else:
                 state.online_failures += 1
             rank_trained = self.rank()
-            self.trainer.train(self.sampler, cfg.online_epochs)
-            stats = self.trainer.unit_stats()
+            unit = self._account(state, self.trainer.train(self.sampler, cfg.online_epochs))
             record = {
                 "stage": "online",
                 "iteration": iteration,
                 "rank_trained": rank_trained,
-                **stats,
+                **unit.record(),
                 "rollout_seed": episode.attrs["seed"],
                 "rollout_steps": len(episode),
                 "rollout_success": episode.success,
@@ -372,7 +426,7 @@ class DaggerRunner:
             state.iterations_done = iteration
             self._commit(state, record)
             bar.set_postfix(
-                loss=f"{stats['loss']:.4f}",
+                loss=f"{unit.loss:.4f}",
                 labels=state.labels_online,
                 sr=record.get("eval_success_rate", "-"),
                 refresh=False,

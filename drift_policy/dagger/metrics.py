@@ -1,5 +1,6 @@
-"""Metrics of a DAgger run: one JSON line per offline epoch and per online iteration, a
-training-time clock, and the summary of a finished run.
+"""Metrics of a DAgger run: one JSON line per offline epoch and per online iteration, the
+training figures of such a unit (:class:`UnitFigures`) and the stopwatch that times them, and
+the summary of a finished run.
 
 Every line has ``stage`` ("offline" or "online"), ``epoch`` or ``iteration``, the batch times,
 loss, rank and trainable parameters of that stage unit, and the running totals: cumulative
@@ -31,10 +32,13 @@ import os
 import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
+
+if TYPE_CHECKING:
+    from drift_policy.dagger.world import World
 
 
 class MetricsLog:
@@ -82,47 +86,99 @@ def read_metrics(path: str | os.PathLike[str]) -> Iterator[dict[str, Any]]:
             yield json.loads(line)
 
 
-class TrainClock:
-    """Wall-clock seconds of training compute only, synchronised on CUDA.
+class Stopwatch:
+    """Wall-clock seconds of one span of training compute, synchronised on CUDA (so that
+    the kernels the span launched are counted):
 
-    ``with clock.batch():`` around one optimizer step (and its EMA update) adds to the batch
-    times of the current stage; ``with clock.extra():`` around other training compute (a rank
-    change) adds to the total only.
+        with Stopwatch(device) as watch:
+            ...
+        watch.seconds
     """
 
     def __init__(self, device: torch.device) -> None:
         self.device = device
-        self.total = 0.0
-        self.batch_times: list[float] = []
+        self.seconds = 0.0
+        self._start = 0.0
 
     def _sync(self) -> None:
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
 
-    class _Span:
-        def __init__(self, clock: TrainClock, is_batch: bool) -> None:
-            self.clock, self.is_batch = clock, is_batch
+    def __enter__(self) -> Stopwatch:
+        self._sync()
+        self._start = time.perf_counter()
+        return self
 
-        def __enter__(self) -> None:
-            self.clock._sync()
-            self.start = time.perf_counter()
+    def __exit__(self, *exc: object) -> None:
+        self._sync()
+        self.seconds = time.perf_counter() - self._start
 
-        def __exit__(self, *exc: object) -> None:
-            self.clock._sync()
-            elapsed = time.perf_counter() - self.start
-            self.clock.total += elapsed
-            if self.is_batch:
-                self.clock.batch_times.append(elapsed)
 
-    def batch(self) -> TrainClock._Span:
-        return TrainClock._Span(self, True)
+@dataclasses.dataclass(frozen=True)
+class UnitFigures:
+    """The training figures of one unit of a run (an offline epoch or an online iteration).
 
-    def extra(self) -> TrainClock._Span:
-        return TrainClock._Span(self, False)
+    The trainer returns one per training pass (this process's figures); the rank changes that
+    close the unit add their time (:meth:`plus_change`), and :meth:`over` turns the figures of
+    every process into the unit's figures of the run.
+    """
 
-    def take_batch_times(self) -> list[float]:
-        times, self.batch_times = self.batch_times, []
-        return times
+    batches: int  # optimizer steps
+    batch_time_sum_s: float  # their times (each with its EMA update), summed
+    loss: float  # mean training loss over the batches
+    change_s: float = 0.0  # rank changes and the switch to online, with their DDP wrapper
+
+    def __post_init__(self) -> None:
+        if self.batches < 1:
+            raise ValueError(f"UnitFigures: batches must be >= 1, got {self.batches}")
+        if not math.isfinite(self.loss):
+            raise ValueError(f"UnitFigures: loss must be finite, got {self.loss}")
+        for name in ("batch_time_sum_s", "change_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"UnitFigures: {name} must be finite and >= 0, got {value}")
+
+    @property
+    def mbt_s(self) -> float:
+        """Mean batch training time."""
+        return self.batch_time_sum_s / self.batches
+
+    @property
+    def train_time_s(self) -> float:
+        """The training passes' compute time (the optimizer steps')."""
+        return self.batch_time_sum_s
+
+    @property
+    def ct_s(self) -> float:
+        """What the unit adds to the cumulative training time: its optimizer steps and rank
+        changes."""
+        return self.batch_time_sum_s + self.change_s
+
+    def plus_change(self, seconds: float) -> UnitFigures:
+        """These figures with ``seconds`` more of rank-change compute."""
+        return dataclasses.replace(self, change_s=self.change_s + seconds)
+
+    def over(self, world: World) -> UnitFigures:
+        """The unit's figures over every process (one collective; every process calls it and
+        gets the same): the times of the slowest process (a MAX of the batch times and, apart,
+        of the rank changes), the loss averaged over the processes' shards (each process's
+        loss is its shard's mean over the same number of batches). One process: itself."""
+        if not world.distributed:
+            return self
+        (batch_sum, change, _), (_, _, loss) = world.max_and_mean(
+            [self.batch_time_sum_s, self.change_s, self.loss]
+        )
+        return UnitFigures(self.batches, batch_sum, loss, change)
+
+    def record(self) -> dict[str, Any]:
+        """The unit's fields of a metrics line."""
+        return {
+            "batches": self.batches,
+            "batch_time_sum_s": self.batch_time_sum_s,
+            "mbt_s": self.mbt_s,
+            "loss": self.loss,
+            "train_time_s": self.train_time_s,
+        }
 
 
 @dataclasses.dataclass(frozen=True)

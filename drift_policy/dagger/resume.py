@@ -4,9 +4,10 @@ episode store and metrics file to what the checkpoint counted.
 A checkpoint (``run_dir/checkpoint.pt``, written after every epoch and iteration) holds:
 
 - ``config``: the run's :class:`DaggerConfig` as a dict (a resumed run must have the same);
-- ``state``: the :class:`RunState` (structure of the adapted module, progress, totals);
+- ``state``: the :class:`RunState` (structure of the adapted module, progress, totals, the
+  cumulative training time);
 - ``trainer``: the policy's, optimizer's (with its parameter order), scheduler's and EMA's
-  state dicts, the random-number generators and the training clock;
+  state dicts and the random-number generators;
 - ``online_episodes`` and ``metrics_lines``: how many episodes the online store and how many
   lines the metrics file held when it was written;
 - ``world_size`` and ``train_generators``: how many processes trained, and each one's

@@ -27,6 +27,7 @@ class RunState:
     interventions_total: int = 0  # gate firings so far
     online_successes: int = 0  # online rollouts that succeeded
     online_failures: int = 0
+    ct_s: float = 0.0  # cumulative training time (the slowest process's, unit by unit)
     sessions: list[dict[str, Any]] = dataclasses.field(default_factory=list)  # machine per part
 
     def is_complete(self, config: RunLength) -> bool:

@@ -1,5 +1,9 @@
 """The learner's training side of a run: the policy with its adapter plan, the optimizer, the
-EMA, the rank scheduler, the random-number generators and the training clock.
+EMA, the rank scheduler and the random-number generators.
+
+Its training passes and rank changes return what they did as values (:class:`UnitFigures`,
+:class:`Change`): the optimizer steps' times and loss, the seconds of training compute a change
+took. The runner sums them into the run's records; nothing is carried between calls.
 
 Under several processes (:class:`~drift_policy.dagger.world.World`) the policy trains through
 a DistributedDataParallel wrapper (:mod:`drift_policy.distributed`), rebuilt after every change
@@ -13,10 +17,9 @@ correlated. DDP averages the shards' gradients, so N processes compute what one 
 
 from __future__ import annotations
 
-import contextlib
+import dataclasses
 import inspect
 import math
-from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -24,17 +27,16 @@ import torch
 from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 
-from drift_policy import RankScheduler, distributed, trainable_count
+from drift_policy import EMA, RankScheduler, distributed, trainable_count
 from drift_policy.dagger import resume
 from drift_policy.dagger.actor import policy_actor, to_torch
 from drift_policy.dagger.adapters import Structure, plan_for
 from drift_policy.dagger.config import DaggerConfig
-from drift_policy.dagger.metrics import TrainClock
+from drift_policy.dagger.metrics import Stopwatch, UnitFigures
 from drift_policy.dagger.optimizer import make_optimizer, parameter_order
 from drift_policy.dagger.rollout import Actor
 from drift_policy.dagger.windows import WindowSampler
 from drift_policy.dagger.world import World
-from drift_policy.diffusion import EMA
 
 
 class LossModule(nn.Module):
@@ -61,12 +63,22 @@ def ddp_settings(device: torch.device) -> dict[str, Any]:
     return settings
 
 
+@dataclasses.dataclass(frozen=True)
+class Change:
+    """A change of the trainable tensors (the scheduler's next rank, the switch to online
+    adaptation): the seconds of training compute it took on this process (the change and its
+    fresh DDP wrapper), and the adapted module's new structure if that changed."""
+
+    seconds: float
+    structure: Structure | None = None
+
+
 class Trainer:
     """Trains ``policy`` (its sub-module ``adapt`` carries the adapter) as ``config`` says.
 
     A fresh run calls :meth:`start`; a resumed one :meth:`restore` with what
-    :meth:`state_dict` saved. The clock counts training compute only: optimizer steps with
-    their EMA updates (``clock.batch()``) and rank changes (``clock.extra()``).
+    :meth:`state_dict` saved. Only training compute is timed: the optimizer steps with their
+    EMA updates (:meth:`train`'s figures) and the rank changes (:class:`Change`).
     """
 
     def __init__(
@@ -84,7 +96,6 @@ class Trainer:
         self.world = World.single() if world is None else world
         self.world.shard_size(config.batch_size)  # refuse a batch that does not divide
         self.plan = plan_for(config, self.module, adapt)
-        self.clock = TrainClock(device)
         self.rng = np.random.default_rng(config.seed)
         train_seed = self.world.generator_seed(config.seed)
         self.train_gen = torch.Generator(device=device).manual_seed(train_seed)
@@ -93,7 +104,6 @@ class Trainer:
         self.scheduler: RankScheduler | None = None
         self.ema: EMA | None = None
         self.replica: nn.Module | None = None  # the DDP wrapper (several processes only)
-        self._unit: dict[str, Any] = {}
 
     @property
     def module(self) -> nn.Module:
@@ -123,7 +133,6 @@ class Trainer:
             "scheduler": None if self.scheduler is None else self.scheduler.state_dict(),
             "ema": None if self.ema is None else self.ema.state_dict(),
             "rng": resume.rng_state(self.rng, self._generators()),
-            "clock_total": self.clock.total,
         }
 
     def restore(self, structure: Structure, saved: dict[str, Any]) -> None:
@@ -143,7 +152,6 @@ class Trainer:
             self.ema = EMA(self.policy, power=cfg.ema_power)
             self.ema.load_state_dict(saved["ema"])
         resume.set_rng_state(saved["rng"], self.rng, self._generators())
-        self.clock.total = saved["clock_total"]
         self._wrap()
 
     def _wrap(self) -> None:
@@ -168,24 +176,24 @@ class Trainer:
 
     # -- training -----------------------------------------------------------------------
 
-    def train(self, sampler: WindowSampler, epochs: float) -> dict[str, Any]:
+    def train(self, sampler: WindowSampler, epochs: float) -> UnitFigures:
         """``epochs`` passes over the sampler's windows (each batch: this process's shard of
-        the global batch); the unit's batch count and mean loss (this process's: the
-        records take :meth:`unit_stats`)."""
+        the global batch). Returns this process's figures: the batch count, the optimizer
+        steps' times and the mean loss of its shards (:meth:`UnitFigures.over` makes them
+        the run's)."""
         assert self.optimizer is not None
         cfg = self.config
         self.policy.train()
         batches = max(1, math.ceil(epochs * len(sampler) / cfg.batch_size))
         shard = self.world.shard(cfg.batch_size) if self.world.distributed else None
-        start_total = self.clock.total
-        losses = []
+        losses, seconds = [], 0.0
         for _ in range(batches):
             batch = sampler.sample(cfg.batch_size, self.rng, shard)
             tensors = {
                 "obs": to_torch(batch["obs"], self.device),  # type: ignore[arg-type]
                 "action": torch.as_tensor(batch["action"]).to(self.device),
             }
-            with self.clock.batch():
+            with Stopwatch(self.device) as watch:
                 self.optimizer.zero_grad(set_to_none=True)
                 if self.replica is not None:
                     loss = self.replica(tensors, self.train_gen)
@@ -195,62 +203,30 @@ class Trainer:
                 self.optimizer.step()
                 if self.ema is not None:
                     self.ema.update(self.policy)
+            seconds += watch.seconds
             value = float(loss.detach())
             if not math.isfinite(value):
                 raise FloatingPointError(f"training loss became {value}")
             losses.append(value)
-        times = self.clock.take_batch_times()
-        self._unit = {
-            "batches": batches,
-            "batch_time_sum_s": float(sum(times)),
-            "loss": float(np.mean(losses)),
-            "train_time_s": self.clock.total - start_total,
-            "extra_s": self._unit.get("extra_s", 0.0),
-            "start_total": self._unit.get("start_total", start_total),
-        }
-        return {"batches": batches, "loss": self._unit["loss"]}
+        return UnitFigures(batches, seconds, float(np.mean(losses)))
 
-    def unit_stats(self) -> dict[str, Any]:
-        """The training figures of the unit (epoch or iteration) since the last call, over
-        every process in one reduction: batch times and training time of the slowest process
-        (MAX), the loss averaged over the processes' shards; the clock's total becomes the
-        unit's start plus the slowest process's training and rank-change time, on every
-        process alike."""
-        unit, self._unit = self._unit, {}
-        local = [unit["batch_time_sum_s"], unit["train_time_s"], unit["extra_s"], unit["loss"]]
-        (batch_sum, train_time, extra, _), (_, _, _, loss) = self.world.max_and_mean(local)
-        if self.world.distributed:
-            self.clock.total = unit["start_total"] + train_time + extra
-        return {
-            "batches": unit["batches"],
-            "batch_time_sum_s": batch_sum,
-            "mbt_s": batch_sum / unit["batches"],
-            "loss": loss,
-            "train_time_s": train_time,
-        }
-
-    @contextlib.contextmanager
-    def _change(self) -> Iterator[None]:
-        """A change of the trainable tensors, timed as training compute with the fresh DDP
-        wrapper it needs, and noted for :meth:`unit_stats`."""
-        self._unit.setdefault("start_total", self.clock.total)
-        before = self.clock.total
-        with self.clock.extra():
-            yield
-            self._wrap()
-        self._unit["extra_s"] = self._unit.get("extra_s", 0.0) + self.clock.total - before
-
-    def end_epoch(self) -> None:
+    def end_epoch(self) -> Change:
         """After an offline epoch: the scheduler's next rank (timed as training compute)."""
-        if self.scheduler is not None:
-            with self._change():
-                self.scheduler.step()
+        if self.scheduler is None:
+            return Change(0.0)
+        with Stopwatch(self.device) as watch:
+            self.scheduler.step()
+            self._wrap()
+        return Change(watch.seconds)
 
-    def to_online(self) -> Structure | None:
-        """The switch to online adaptation (timed); the module's new structure if it changed."""
+    def to_online(self) -> Change:
+        """The switch to online adaptation (timed as training compute), with the module's new
+        structure if it changed."""
         assert self.optimizer is not None
-        with self._change():
-            return self.plan.to_online(self.module, self.optimizer)
+        with Stopwatch(self.device) as watch:
+            structure = self.plan.to_online(self.module, self.optimizer)
+            self._wrap()
+        return Change(watch.seconds, structure)
 
     # -- reading ------------------------------------------------------------------------
 

@@ -1,6 +1,7 @@
 """The reference diffusion policy (Chi et al. style) used by the examples and benchmarks.
 
-The rank-modulation adapter does not depend on anything here.
+The rank-modulation adapter does not depend on anything here. :class:`EMA` is
+:class:`drift_policy.ema.EMA`, the weight-space average the policy is evaluated with.
 """
 
 try:
@@ -11,11 +12,11 @@ except ImportError as error:
         'pip install "drift-mvs[policy]"'
     ) from error
 
-from drift_policy.diffusion.ema import EMA, plain_copy
 from drift_policy.diffusion.encoders import ImageEncoder, ObservationEncoder, StateEncoder
 from drift_policy.diffusion.normalizer import RangeNormalizer, normalize_image
 from drift_policy.diffusion.policy import DiffusionPolicy, PolicyConfig
 from drift_policy.diffusion.unet import ConditionalUnet1D
+from drift_policy.ema import EMA
 
 __all__ = [
     "EMA",
@@ -27,5 +28,4 @@ __all__ = [
     "RangeNormalizer",
     "StateEncoder",
     "normalize_image",
-    "plain_copy",
 ]

@@ -27,8 +27,9 @@ torchvision's ResNet-18 with GroupNorm (the paper's; the ``vision`` extra); both
 spatial softmax by default.
 
 The U-Net is ``policy.noise_net``; rank modulation is applied to it
-(``drift_policy.modulate(policy.noise_net)``). Use :class:`drift_policy.diffusion.EMA` for the
-averaged weights used at evaluation.
+(``drift_policy.modulate(policy.noise_net)``). Evaluate the averaged weights of
+:class:`drift_policy.EMA` (``EMA(policy)``, ``ema.update(policy)`` after every optimizer step,
+``ema.averaged.predict_action(...)``): it stays exact across the U-Net's rank changes.
 """
 
 from __future__ import annotations

@@ -1,5 +1,6 @@
-"""DRIFT rank modulation: SVD-split layers (:mod:`.layer`), how they are split (:mod:`.split`),
-how they compute (:mod:`.paths`), and the model-level API (:mod:`.modulate`)."""
+"""DRIFT rank modulation: SVD-split layers (:mod:`.layer`), what a rank change computes and
+guarantees (:mod:`.rank_change`, numerics in :mod:`.svd`), how a factored layer computes
+(:mod:`.paths`), and the model-level API (:mod:`.modulate`)."""
 
 from drift_policy.modulation.layer import PATH_CHOICES, RankModulated
 from drift_policy.modulation.modulate import (

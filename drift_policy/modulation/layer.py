@@ -14,11 +14,12 @@ The effective weight is ``w_frozen + u diag(s) vh``. At its full rank, min(m, n)
 holds an ordinary trainable ``weight`` instead and computes exactly what the plain layer
 computes: every direction is trainable, so nothing is frozen and there is nothing to factor.
 
-Changing the rank splits again (:mod:`drift_policy.modulation.split`): the frozen part is the
-exact residual, so the output is preserved up to float rounding, no randomly initialised
-parameter appears, and the factors are re-orthonormalised. New ``Parameter`` objects replace
-the old ones; the returned :class:`~drift_policy.adapted.Replacement` tells
-:func:`drift_policy.rebind_optimizer` what replaced what.
+Changing the rank splits again (a :class:`~drift_policy.modulation.rank_change.RankChange`,
+whose contract says what is kept): the frozen part is the exact residual, so the output is
+preserved up to float rounding, no randomly initialised parameter appears, and the factors are
+re-orthonormalised. New ``Parameter`` objects replace the old ones; the returned
+:class:`~drift_policy.Replacement` tells :func:`drift_policy.rebind_optimizer` what replaced
+what, and carries the rank change whose maps move the optimizer's moments.
 
 Every forward pass computes from the tensors as they are (no cached weight), so any way of
 updating them (any optimizer, ``p.data`` writes, ``load_state_dict``,
@@ -31,15 +32,16 @@ import torch
 from torch import Tensor, nn
 
 from drift_policy.adapted.functional import frozen_dense
-from drift_policy.adapted.layer import AdaptedLayer, Replacement, Resplit, check_rank
+from drift_policy.adapted.layer import AdaptedLayer, Replacement, check_rank
 from drift_policy.adapted.spec import LayerSpec
 from drift_policy.exceptions import DriftPolicyError
-from drift_policy.modulation import paths, split
+from drift_policy.modulation import paths, svd
+from drift_policy.modulation.rank_change import RankChange
 
 #: ``path`` values: "auto" (the rule of :func:`paths.choose`) or a forced training path.
 PATH_CHOICES = ("auto", *paths.PATHS)
 
-__all__ = ["PATH_CHOICES", "RankModulated", "Replacement", "Resplit", "check_rank"]
+__all__ = ["PATH_CHOICES", "RankModulated"]
 
 
 def _all_finite(tensor: Tensor) -> bool:
@@ -151,21 +153,18 @@ class RankModulated(AdaptedLayer):
             self.register_parameter(key, value)
         self.register_buffer("w_frozen", w_frozen)
 
-    def _install_split(
-        self,
-        parts: tuple[Tensor, Tensor, Tensor, Tensor],
-        bias: nn.Parameter | None,
-        dtype: torch.dtype,
-        requires_grad: bool,
-    ) -> None:
-        u, s, vh, frozen = (t.to(dtype).contiguous() for t in parts)
-        self._install_factors(
-            nn.Parameter(u, requires_grad),
-            nn.Parameter(s, requires_grad),
-            nn.Parameter(vh, requires_grad),
-            frozen,
-            bias,
-        )
+    def _install(self, change: RankChange, requires_grad: bool) -> None:
+        """Hold the tensors of ``change`` (new Parameter objects; the bias stays)."""
+        bias = self._clear_tensors()
+        if change.new is None:
+            assert change.weight is not None
+            weight = nn.Parameter(change.weight.view(self.spec.weight_shape), requires_grad)
+            self._install_dense(weight, bias)
+        else:
+            assert change.frozen is not None
+            u, s, vh = (nn.Parameter(t, requires_grad) for t in change.new)
+            self._install_factors(u, s, vh, change.frozen, bias)
+        self.rank.fill_(change.new_rank)
 
     # -- changing the rank ----------------------------------------------------------------
 
@@ -189,29 +188,18 @@ class RankModulated(AdaptedLayer):
         self._check_finite(where)
         old = self.trainable_tensors()
         requires_grad = all(p.requires_grad for p in old.values())
-        dtype = next(iter(old.values())).dtype
-        m, n = self.matrix_shape
         # Outside any inference_mode the caller is in: the new tensors must be usable by
         # autograd later.
         with torch.no_grad(), torch.inference_mode(False):
             if self.is_dense:
-                parts = split.split_dense(self.weight.detach().reshape(m, n), target)
+                matrix = self.weight.detach().reshape(self.matrix_shape)
+                change = RankChange.from_dense(matrix, target, where=where)
             else:
                 u, s, vh = (t.detach() for t in (self.u, self.s, self.vh))
-                frozen = self.w_frozen
-                if target == self.max_rank:
-                    weight = torch.addmm(frozen, u * s, vh).view(self.spec.weight_shape)
-                    bias = self._clear_tensors()
-                    self._install_dense(nn.Parameter(weight.contiguous(), requires_grad), bias)
-                    self.rank.fill_(target)
-                    return Replacement(
-                        self, self.module_name, old_rank, target, old, self.trainable_tensors()
-                    )
-                parts = split.resplit(u, s, vh, frozen, target)
-            bias = self._clear_tensors()
-            self._install_split(parts, bias, dtype, requires_grad)
-        self.rank.fill_(target)
-        return Replacement(self, self.module_name, old_rank, target, old, self.trainable_tensors())
+                change = RankChange.from_factors(u, s, vh, self.w_frozen, target, where=where)
+            self._install(change, requires_grad)
+        new = self.trainable_tensors()
+        return Replacement(self, self.module_name, old_rank, target, old, new, change)
 
     def reorthonormalize(self) -> Replacement | None:
         """Make ``u`` and ``vh`` orthonormal again without changing ``u diag(s) vh`` (the small
@@ -221,19 +209,14 @@ class RankModulated(AdaptedLayer):
             return None
         old = self.trainable_tensors()
         requires_grad = all(p.requires_grad for p in old.values())
-        rank, dtype = self.current_rank, self.u.dtype
+        rank = self.current_rank
         with torch.no_grad(), torch.inference_mode(False):
-            found = split.reorthonormalized(self.u, self.s, self.vh)
-            if found is None:
-                raise DriftPolicyError(
-                    f"module {self.module_name!r}: the factors lost their rank; "
-                    "re-split with set_rank(..., force=True)"
-                )
-            u, s, vh = found
-            frozen = self.w_frozen
-            bias = self._clear_tensors()
-            self._install_split((u, s, vh, frozen), bias, dtype, requires_grad)
-        return Replacement(self, self.module_name, rank, rank, old, self.trainable_tensors())
+            u, s, vh = (t.detach() for t in (self.u, self.s, self.vh))
+            where = f"module {self.module_name!r}"
+            change = RankChange.reorthonormalized(u, s, vh, self.w_frozen, where=where)
+            self._install(change, requires_grad)
+        new = self.trainable_tensors()
+        return Replacement(self, self.module_name, rank, rank, old, new, change)
 
     # -- checkpoints ----------------------------------------------------------------------
 
@@ -258,14 +241,14 @@ class RankModulated(AdaptedLayer):
         elif (
             prefix + "weight" in state_dict
             and prefix + "u" not in state_dict
-            and not self._plain_into_split(state_dict, prefix, errors)
+            and not self._plain_into_factors(state_dict, prefix, errors)
         ):
             return
         super()._load_from_state_dict(
             state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, errors
         )
 
-    def _plain_into_split(self, state_dict: dict, prefix: str, errors: list[str]) -> bool:
+    def _plain_into_factors(self, state_dict: dict, prefix: str, errors: list[str]) -> bool:
         """Rewrite a plain layer's ``weight`` entry into this layer's current form."""
         weight = state_dict[prefix + "weight"]
         if tuple(weight.shape) != self.spec.weight_shape:
@@ -284,9 +267,12 @@ class RankModulated(AdaptedLayer):
             if not _all_finite(matrix):
                 errors.append(f"{prefix}weight: NaN or infinite values")
                 return False
-            parts = split.split_dense(matrix.to(split.working_dtype(ref.dtype)), self.current_rank)
+            work = matrix.to(svd.working_dtype(ref.dtype))
+            change = RankChange.from_dense(work, self.current_rank, ref.dtype, prefix + "weight")
+        assert change.new is not None and change.frozen is not None
+        parts = (*change.new, change.frozen)
         for name, value in zip(("u", "s", "vh", "w_frozen"), parts, strict=True):
-            state_dict[prefix + name] = value.to(ref.dtype)
+            state_dict[prefix + name] = value
         del state_dict[prefix + "weight"]
         return True
 
@@ -366,7 +352,7 @@ class RankModulated(AdaptedLayer):
                 return self.spec.dense(x, weight, bias, output_padding)
             return frozen_dense(self.spec, x, weight, bias, output_padding)
         u, s, vh = params["u"], params["s"], params["vh"]
-        w = paths.SplitWeight(self._buffers["w_frozen"], u, s, vh)  # type: ignore[arg-type]
+        w = paths.FactoredWeight(self._buffers["w_frozen"], u, s, vh)  # type: ignore[arg-type]
         if torch.is_grad_enabled() and (u.requires_grad or s.requires_grad or vh.requires_grad):  # type: ignore[union-attr]
             return paths.train(self.choose_path(x), self.spec, x, w, bias, output_padding)
         factorised = self._factorised(x, u.shape[1])  # type: ignore[union-attr]

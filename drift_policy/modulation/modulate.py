@@ -5,25 +5,31 @@ take them out again.
     max_rank(model)               # the largest per-layer full rank
     set_rank(model, 256, optimizer=opt)   # re-split every layer at min(256, its own maximum)
     plain = demodulate(model)     # ordinary layers with the effective weights
+
+Conventions shared with LoRA (:mod:`drift_policy.lora`): ``modulate`` and ``demodulate`` return
+the model; every function that replaces trainable tensors of an adapted model (``set_rank``,
+``reorthonormalize``, ``inject_lora``, ``set_lora_rank``, ``merge_lora``) takes ``optimizer=``
+and returns the list of :class:`~drift_policy.Replacement` records, one per changed layer.
+``optimizer=opt`` rebinds ``opt`` (:func:`drift_policy.rebind_optimizer`); ``optimizer=None``
+says that no optimizer holds the model's parameters (a model loaded for evaluation, or one
+whose optimizer you build afterwards); leaving it out means "not said", and the rank changes
+used during training (``set_rank``, ``reorthonormalize``, ``set_lora_rank``) then warn once per
+model if they replaced trainable tensors, because an optimizer built before would keep the old
+tensors and never train the new ones.
 """
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Callable, Sequence
 
-import torch
 from torch import nn
 
 from drift_policy.adapted.layer import Replacement, check_rank
 from drift_policy.adapted.select import replace_modules, select_targets
-from drift_policy.exceptions import (
-    DriftPolicyWarning,
-    InvalidRankError,
-    NoModulatedLayerError,
-)
+from drift_policy.exceptions import InvalidRankError, NoModulatedLayerError
 from drift_policy.modulation.layer import PATH_CHOICES, RankModulated
-from drift_policy.optim import MomentPolicy, check_optimizer, rebind_optimizer
+from drift_policy.optim import NOT_GIVEN, MomentPolicy, OptimizerArg, check_optimizer
+from drift_policy.optim.rebind import optimizer_given, rebind_or_warn
 
 
 def modulate(
@@ -31,7 +37,7 @@ def modulate(
     rank: int | None = None,
     layers: Sequence[type[nn.Module]] = (nn.Conv1d,),
     exclude: Sequence[str] = (),
-    optimizer: torch.optim.Optimizer | None = None,
+    optimizer: OptimizerArg = NOT_GIVEN,
     moments: MomentPolicy = "project",
 ) -> nn.Module:
     """Replace every layer of a type in ``layers`` by a :class:`RankModulated` layer, in place.
@@ -44,7 +50,8 @@ def modulate(
     ``rank`` every layer is split at once; pass ``optimizer`` if one already holds the model's
     parameters (modulating first and building the optimizer afterwards is the usual order, so
     this call does not warn without one). Returns ``model`` (or the new layer if ``model``
-    itself is a matching layer).
+    itself is a matching layer); call :func:`set_rank` instead of passing ``rank`` for the
+    :class:`~drift_policy.Replacement` records.
     """
     targets = select_targets(model, layers, exclude, "modulate")
     wrapped = {key: RankModulated.from_layer(m, n) for key, (n, m) in targets.items()}
@@ -79,39 +86,25 @@ def _require_layers(model: nn.Module, caller: str) -> list[tuple[str, RankModula
 def _resplit(
     found: list[tuple[str, RankModulated]],
     operation: Callable[[RankModulated], Replacement | None],
-    optimizer: torch.optim.Optimizer | None,
+    optimizer: OptimizerArg,
     moments: MomentPolicy,
     caller: str,
     warn: bool = True,
 ) -> list[Replacement]:
     """Apply ``operation`` to every layer, then rebind ``optimizer`` (checked beforehand, so
-    that a bad optimizer changes nothing). Without an optimizer, replacing trainable tensors
-    warns once per model (see :func:`set_rank`)."""
-    if optimizer is not None:
+    that a bad optimizer changes nothing). With ``optimizer`` not given, replacing trainable
+    tensors warns once per model (see the module doc)."""
+    if optimizer_given(optimizer):
         tensors = [t for _, layer in found for t in layer.trainable_tensors().values()]
-        check_optimizer(optimizer, moments, tensors)
+        check_optimizer(optimizer, moments, tensors)  # type: ignore[arg-type]
     changes = []
     for name, layer in found:
         change = operation(layer)
         if change is not None:
             change.name = name
             changes.append(change)
-    if optimizer is not None:
-        rebind_optimizer(optimizer, changes, moments)
-    elif warn and any(p.requires_grad for c in changes for p in c.old.values()):
-        layers = [layer for _, layer in found]
-        if not any(getattr(layer, "_warned_no_optimizer", False) for layer in layers):
-            for layer in layers:
-                layer._warned_no_optimizer = True
-            warnings.warn(
-                f"{caller} replaced the trainable tensors of {len(changes)} layer(s) without "
-                "optimizer=: an optimizer built before keeps updating the old tensors, which "
-                "are no longer in the model, and never sees the new ones. Pass optimizer=opt "
-                "(or call drift_policy.rebind_optimizer(opt, changes) with the returned "
-                "changes). Warned once per model.",
-                DriftPolicyWarning,
-                stacklevel=3,
-            )
+    layers = [layer for _, layer in found]
+    rebind_or_warn(optimizer, changes, moments, caller, layers, warn, stacklevel=3)
     return changes
 
 
@@ -128,7 +121,7 @@ def ranks(model: nn.Module) -> dict[str, tuple[int, int]]:
 def set_rank(
     model: nn.Module,
     rank: int,
-    optimizer: torch.optim.Optimizer | None = None,
+    optimizer: OptimizerArg = NOT_GIVEN,
     moments: MomentPolicy = "project",
     force: bool = False,
 ) -> list[Replacement]:
@@ -136,9 +129,10 @@ def set_rank(
 
     Each layer whose rank changes is re-split from its current effective weight (``force``
     re-splits factored layers at an unchanged rank too). With ``optimizer`` the optimizer is
-    rebound afterwards (:func:`drift_policy.rebind_optimizer`, with ``moments``). Without it,
-    replacing trainable tensors emits a :class:`~drift_policy.DriftPolicyWarning` once per
-    model: an optimizer built earlier would keep the old tensors and never train the new ones.
+    rebound afterwards (:func:`drift_policy.rebind_optimizer`, with ``moments``);
+    ``optimizer=None`` says none holds the model's parameters. Left out, replacing trainable
+    tensors emits a :class:`~drift_policy.DriftPolicyWarning` once per model: an optimizer
+    built earlier would keep the old tensors and never train the new ones.
     Returns the re-split layers' :class:`~drift_policy.Replacement` records.
     """
     found = _require_layers(model, "set_rank")
@@ -153,7 +147,7 @@ def set_rank(
 
 def reorthonormalize(
     model: nn.Module,
-    optimizer: torch.optim.Optimizer | None = None,
+    optimizer: OptimizerArg = NOT_GIVEN,
     moments: MomentPolicy = "project",
 ) -> list[Replacement]:
     """Re-orthonormalise every factored layer's ``u`` and ``vh`` by QR, keeping the weights

@@ -18,7 +18,7 @@ Training (the factors need gradients):
     The same forward; backward computes only the input gradient with the library and the factor
     gradients from matrix products on the unfolded input (``2 r (m + n) p``) instead of a dense
     weight gradient (``m n p``, which oneDNN runs slowly on short sequences).
-``split`` (Conv1d)
+``factored`` (Conv1d)
     No recomposition: the frozen part runs as a convolution that needs no weight gradient, the
     trainable part as matrix products on the unfolded input (``3 r (m + n) p`` in all, plus a
     second input-gradient call): the cheapest for wide layers at low rank on short sequences.
@@ -50,12 +50,12 @@ from drift_policy.adapted.functional import add_bias, frozen_dense
 from drift_policy.adapted.spec import LayerSpec
 
 #: Training paths, in the order ties are broken.
-PATHS = ("reference", "recompose", "split")
+PATHS = ("reference", "recompose", "factored")
 
 _conv_backward = torch.ops.aten.convolution_backward
 
 
-class SplitWeight(NamedTuple):
+class FactoredWeight(NamedTuple):
     """A factored layer's weight: ``w_frozen + u diag(s) vh`` (w_frozen as an m x n matrix)."""
 
     w_frozen: Tensor
@@ -82,7 +82,7 @@ def training_costs(
     costs = {"reference": 2 * mn * p + dx + 3 * mn * r}
     if fast_conv(spec):
         costs["recompose"] = mn * p + dx + mn * r + 2 * r * (m + n) * p
-        costs["split"] = mn * p + dx + 3 * r * m * p + (3 if needs_dx else 2) * r * n * p
+        costs["factored"] = mn * p + dx + 3 * r * m * p + (3 if needs_dx else 2) * r * n * p
     return costs
 
 
@@ -214,8 +214,8 @@ class _RecomposeConv(torch.autograd.Function):
         return dx, None, gu, gs, gvh, db, None, None
 
 
-class _SplitConv(torch.autograd.Function):
-    """``split``: frozen convolution (no weight gradient) plus the trainable part as products on
+class _FactoredConv(torch.autograd.Function):
+    """``factored``: frozen convolution (no weight gradient) plus the trainable part as products on
     the unfolded input, which is kept for the backward pass (k times the input's size: the
     time of a second unfolding was the larger cost)."""
 
@@ -261,14 +261,14 @@ class _SplitConv(torch.autograd.Function):
         return dx, None, gu, gs, gvh, db, None, None
 
 
-_CONV_FUNCTIONS = {"recompose": _RecomposeConv, "split": _SplitConv}
+_CONV_FUNCTIONS = {"recompose": _RecomposeConv, "factored": _FactoredConv}
 
 
 # -- calls ------------------------------------------------------------------------------------
 
 
 def reference(
-    spec: LayerSpec, x: Tensor, w: SplitWeight, bias: Tensor | None, output_padding: int | None
+    spec: LayerSpec, x: Tensor, w: FactoredWeight, bias: Tensor | None, output_padding: int | None
 ) -> Tensor:
     """Recompose the weight, then one ordinary layer call, all through autograd (any layer
     kind). The recomposition runs with autocast off, in the factors' dtype; the layer call
@@ -282,7 +282,7 @@ def train(
     path: str,
     spec: LayerSpec,
     x: Tensor,
-    w: SplitWeight,
+    w: FactoredWeight,
     bias: Tensor | None,
     output_padding: int | None,
 ) -> Tensor:
@@ -306,7 +306,7 @@ def train(
 def frozen(
     spec: LayerSpec,
     x: Tensor,
-    w: SplitWeight,
+    w: FactoredWeight,
     bias: Tensor | None,
     output_padding: int | None,
     factorised: bool,
@@ -332,7 +332,7 @@ def frozen(
 
 __all__ = [
     "PATHS",
-    "SplitWeight",
+    "FactoredWeight",
     "add_bias",
     "choose",
     "factorised_is_cheaper",

@@ -1,11 +1,14 @@
-"""Optimizers across rank changes: rebinding replaced tensors (:mod:`.rebind`) and carrying
-their gradient statistics (:mod:`.transport`)."""
+"""Optimizers across rank changes: rebinding replaced tensors (:mod:`.rebind`) and the linear
+maps that carry their gradient statistics (:mod:`.transport`, used by
+:class:`~drift_policy.modulation.rank_change.RankChange`)."""
 
 from drift_policy.optim.rebind import (
     FIRST_MOMENT_KEYS,
     MOMENT_POLICIES,
+    NOT_GIVEN,
     SECOND_MOMENT_KEYS,
     MomentPolicy,
+    OptimizerArg,
     check_optimizer,
     rebind_optimizer,
 )
@@ -13,8 +16,10 @@ from drift_policy.optim.rebind import (
 __all__ = [
     "FIRST_MOMENT_KEYS",
     "MOMENT_POLICIES",
+    "NOT_GIVEN",
     "SECOND_MOMENT_KEYS",
     "MomentPolicy",
+    "OptimizerArg",
     "check_optimizer",
     "rebind_optimizer",
 ]

@@ -8,12 +8,14 @@ ones. :func:`rebind_optimizer` then edits the optimizer in place:
   its current ``lr`` and hyperparameters, and an LR scheduler attached to the optimizer keeps
   stepping (it only reads and writes ``group["lr"]``). A layer none of whose tensors was in the
   optimizer stays out of it;
-- ``moments="project"`` (the default) carries the optimizer state over: first moments
+- ``moments="project"`` (the default) carries the optimizer state over through the maps of
+  each change's :class:`~drift_policy.modulation.rank_change.RankChange`: first moments
   (``exp_avg``, ``momentum_buffer``, ``grad_avg``) linearly, second moments (``exp_avg_sq``,
   ``max_exp_avg_sq``, ``square_avg``, ``sum``) with squared coefficients, then floored so that
-  Adam's bias-corrected ``v >= m^2`` (see :mod:`drift_policy.optim.transport`); the step
-  count is kept. ``moments="reset"`` drops the state of re-split layers: their tensors start
-  as fresh Adam parameters (step 0, zero moments).
+  Adam's bias-corrected ``v >= m^2`` (:func:`~drift_policy.optim.transport.floor_second_moment`);
+  the step count is kept. ``moments="reset"`` drops the state of re-split layers: their
+  tensors start as fresh Adam parameters (step 0, zero moments). LoRA changes have no moment
+  maps (their adapters are new) and are always rebound with ``"reset"``.
 
 If the optimizer was built from ``model.parameters()``, its parameter order afterwards is again
 ``model.parameters()``'s order, so ``optimizer.state_dict()`` restores into a fresh optimizer
@@ -31,20 +33,32 @@ pass ``moments="reset"`` to start those tensors fresh instead.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
-from typing import Literal
+import enum
+import warnings
+from collections.abc import Iterable, Sequence
+from typing import Final, Literal
 
 import torch
 from torch import Tensor, nn
 
 from drift_policy.adapted.layer import Replacement
-from drift_policy.exceptions import DriftPolicyError, OptimizerStateError
-from drift_policy.optim.transport import (
-    MomentMap,
-    TrainableFactors,
-    compute_dtype,
-    floor_second_moment,
-)
+from drift_policy.exceptions import DriftPolicyError, DriftPolicyWarning, OptimizerStateError
+from drift_policy.optim.transport import floor_second_moment
+
+
+class _NotGiven(enum.Enum):
+    NOT_GIVEN = "NOT_GIVEN"
+
+    def __repr__(self) -> str:
+        return "NOT_GIVEN"
+
+
+#: The default of every ``optimizer=`` argument: the caller did not say. ``optimizer=None``
+#: says "no optimizer holds these parameters"; the rank changes used during training
+#: (``set_rank``, ``reorthonormalize``, ``set_lora_rank``) warn only when it was not said.
+NOT_GIVEN: Final = _NotGiven.NOT_GIVEN
+#: What ``optimizer=`` accepts.
+OptimizerArg = torch.optim.Optimizer | None | Literal[_NotGiven.NOT_GIVEN]
 
 MomentPolicy = Literal["project", "reset"]
 MOMENT_POLICIES = ("project", "reset")
@@ -79,21 +93,13 @@ def check_optimizer(
                 )
 
 
-def _factors(tensors: dict[str, nn.Parameter], dtype: torch.dtype) -> TrainableFactors | None:
-    if "weight" in tensors:
-        return None
-    return tuple(tensors[k].detach().to(dtype) for k in ("u", "s", "vh"))  # type: ignore[return-value]
-
-
 def carry_state(optimizer: torch.optim.Optimizer, change: Replacement, group: dict) -> dict:
     """Optimizer state for the new tensors of ``change`` (name -> state dict)."""
     states = {name: optimizer.state.get(p, {}) for name, p in change.old.items()}
     keys = {k for state in states.values() for k in state}
     if not keys:
         return {}
-    m = change.layer.matrix_shape[0]
-    dtype = compute_dtype(next(iter(change.old.values())).dtype)
-    moment_map = MomentMap(_factors(change.old, dtype), _factors(change.new, dtype))
+    rank_change = change.rank_change
     out: dict[str, dict] = {name: {} for name in change.new}
     for key in sorted(keys):
         values = {name: state.get(key) for name, state in states.items()}
@@ -107,13 +113,13 @@ def carry_state(optimizer: torch.optim.Optimizer, change: Replacement, group: di
         if key in FIRST_MOMENT_KEYS or key in SECOND_MOMENT_KEYS:
             if not present:
                 continue
-            inputs = {}
-            for name, param in change.old.items():
-                value = present.get(name)
-                value = torch.zeros_like(param) if value is None else value
-                value = value.detach().to(dtype)
-                inputs[name] = value.reshape(m, -1) if name == "weight" else value
-            carry = moment_map.linear if key in FIRST_MOMENT_KEYS else moment_map.quadratic
+            assert rank_change is not None  # rebind_optimizer checked it
+            inputs = {
+                name: torch.zeros_like(param) if present.get(name) is None else present[name]
+                for name, param in change.old.items()
+            }
+            first = key in FIRST_MOMENT_KEYS
+            carry = rank_change.carry_first if first else rank_change.carry_second
             for name, value in carry(inputs).items():
                 target = change.new[name]
                 out[name][key] = value.to(target.dtype).reshape(target.shape).contiguous()
@@ -155,6 +161,19 @@ def rebind_optimizer(
     """Replace the re-split tensors of ``changes`` inside ``optimizer`` (see module doc)."""
     changes = list(changes)
     check_optimizer(optimizer, moments, (p for c in changes for p in c.old.values()))
+    if moments == "project":
+        for change in changes:
+            held = any(
+                key in FIRST_MOMENT_KEYS or key in SECOND_MOMENT_KEYS
+                for p in change.old.values()
+                for key in optimizer.state.get(p, {})
+            )
+            if held and change.rank_change is None:
+                raise OptimizerStateError(
+                    f"rebind_optimizer: the change of {change.name!r} ({change}) has no moment "
+                    "maps to carry its optimizer state (a LoRA change: the adapters are new); "
+                    "use moments='reset'"
+                )
     for change in changes:
         where = _positions(optimizer)
         found = [(name, where[id(p)]) for name, p in change.old.items() if id(p) in where]
@@ -177,3 +196,43 @@ def rebind_optimizer(
         for name, param in change.new.items():
             if state.get(name):
                 optimizer.state[param] = state[name]
+
+
+def optimizer_given(optimizer: OptimizerArg) -> bool:
+    """Whether ``optimizer=`` names an optimizer (neither None nor left out)."""
+    return optimizer is not None and optimizer is not NOT_GIVEN
+
+
+def rebind_or_warn(
+    optimizer: OptimizerArg,
+    changes: list[Replacement],
+    moments: MomentPolicy,
+    caller: str,
+    layers: Sequence[nn.Module],
+    warn: bool,
+    stacklevel: int,
+) -> None:
+    """What follows a change of trainable tensors: rebind a given optimizer; with
+    ``optimizer=None`` nothing; left out (and ``warn``), a :class:`DriftPolicyWarning` once per
+    model (marked on ``layers``, the model's adapted layers) if trainable tensors were replaced.
+    ``stacklevel`` points the warning at the user's call."""
+    if optimizer_given(optimizer):
+        rebind_optimizer(optimizer, changes, moments)  # type: ignore[arg-type]
+        return
+    if optimizer is None or not warn:
+        return
+    if not any(p.requires_grad for c in changes for p in c.old.values()):
+        return  # nothing trainable was replaced: no optimizer can miss it
+    if any(getattr(layer, "_warned_no_optimizer", False) for layer in layers):
+        return
+    for layer in layers:
+        layer._warned_no_optimizer = True
+    warnings.warn(
+        f"{caller} replaced the trainable tensors of {len(changes)} layer(s) without "
+        "optimizer=: an optimizer built before keeps updating the old tensors, which are no "
+        "longer in the model, and never sees the new ones. Pass optimizer=opt (or call "
+        "drift_policy.rebind_optimizer(opt, changes) with the returned changes), or "
+        "optimizer=None if no optimizer holds this model's parameters. Warned once per model.",
+        DriftPolicyWarning,
+        stacklevel=stacklevel + 1,
+    )

@@ -1,4 +1,6 @@
-"""Carry gradient statistics (optimizer moments) across a re-split of one layer.
+"""The linear maps that carry gradient statistics (optimizer moments) across a re-split of one
+layer: the numerics behind clauses 4 and 5 of the contract of
+:class:`~drift_policy.modulation.rank_change.RankChange`, which builds them.
 
 A layer's trainable tensors are either the dense weight matrix ``W`` or the factors
 ``(U, s, Vh)`` of its trainable part. A weight-space gradient ``G`` maps to factor gradients as
@@ -10,7 +12,7 @@ linear in ``G``: they are carried by expressing the new factors in the old ones
 (``Vh'^T ~ Vh^T A`` and ``U' ~ U B``) or, from a dense weight, exactly. On the shorter side
 (``U`` for a wide weight, m <= n) the coefficients are the least-squares fit. On the longer side
 the new factor is made from the weight (``Vh' = diag(1/s') U'^T W``, see
-:mod:`drift_policy.modulation.split`), and its coefficient is that of the old trainable part
+:mod:`drift_policy.modulation.svd`), and its coefficient is that of the old trainable part
 ``T = U diag(s) Vh`` in it: ``T^T U' diag(1/s') = Vh^T A`` with ``A = diag(s) U^T U'
 diag(1/s')``, a product along the short side only (the least-squares fit on the long side cost
 two products of r x n matrices, which at the paper's size were half of a rank change). The

@@ -54,7 +54,7 @@ def test_each_plan_through_its_life_cycle(algo, decay, structure, first, online)
     for _ in range(EPOCHS):
         trainer.end_epoch()
         ranks.append(trainer.rank())
-    changed = trainer.to_online()
+    changed = trainer.to_online().structure
     assert trainer.rank() == online
     if trainer.scheduler is not None:  # linear from 32 to 4 over 4 epochs
         assert ranks == [25, 18, 11, 4]

@@ -35,8 +35,8 @@ import drift_envs
 from drift_policy.dagger import DaggerConfig, World, evaluate_waves, read_metrics
 from drift_policy.dagger.training import Trainer
 from drift_policy.dagger.windows import WindowSampler
-from drift_policy.diffusion.ema import plain_copy
 from drift_policy.diffusion.unet import ConditionalUnet1D
+from drift_policy.ema import plain_copy
 from tests.envs.helpers import EXAMPLES
 from tests.multiprocess import run_processes
 
@@ -86,20 +86,19 @@ def _train(world: World, algo: str) -> dict:
     trainer.start(trainer.plan.start())
     sampler, units, local, ranks = _sampler(), [], [], []
     for epoch in (1, 2, "online"):
-        trainer.train(sampler, 1.0)
+        unit = trainer.train(sampler, 1.0)
         if epoch != "online":
-            trainer.end_epoch()
+            unit = unit.plus_change(trainer.end_epoch().seconds)
         if epoch == 2:
-            trainer.to_online()
-        local.append({k: trainer._unit[k] for k in ("batch_time_sum_s", "train_time_s")})
-        units.append(trainer.unit_stats())
+            unit = unit.plus_change(trainer.to_online().seconds)
+        local.append(unit)
+        units.append(unit.over(world))
         ranks.append(trainer.rank())
     return {
         "weights": plain_copy(policy).state_dict(),
         "units": units,
         "local": local,
         "ranks": ranks,
-        "total": trainer.clock.total,
     }
 
 
@@ -128,26 +127,30 @@ def test_two_trainer_processes_match_one_through_the_schedule(trainer_runs):
     for algo in ("hg-dagger", "drift-dagger"):
         assert _difference(two[algo]["weights"], trainer_runs[1][algo]["weights"]) == 0
         assert two[algo]["ranks"] == one[algo]["ranks"]
-        assert [u["batches"] for u in two[algo]["units"]] == [
-            u["batches"] for u in one[algo]["units"]
-        ]
+        assert [u.batches for u in two[algo]["units"]] == [u.batches for u in one[algo]["units"]]
     difference = _difference(two["drift-dagger"]["weights"], one["drift-dagger"]["weights"])
     assert difference <= FACTOR * reference, (difference, reference)
     # The loss of the records is the global batch's: the mean over the two shards.
     for a, b in zip(two["drift-dagger"]["units"], one["drift-dagger"]["units"], strict=True):
-        assert a["loss"] == pytest.approx(b["loss"], rel=1e-9)
+        assert a.loss == pytest.approx(b.loss, rel=1e-9)
 
 
 def test_unit_figures_are_the_slowest_process_and_agree(trainer_runs):
     for algo in ("hg-dagger", "drift-dagger"):
         zero, one = trainer_runs[0][algo], trainer_runs[1][algo]
-        assert zero["units"] == one["units"] and zero["total"] == one["total"]
+        assert zero["units"] == one["units"]
         for i, unit in enumerate(zero["units"]):
-            for key in ("batch_time_sum_s", "train_time_s"):
-                assert unit[key] == max(zero["local"][i][key], one["local"][i][key])
-            assert unit["mbt_s"] == unit["batch_time_sum_s"] / unit["batches"]
-        # The clock: the units' slowest training time plus the rank changes, summed.
-        assert zero["total"] >= sum(u["train_time_s"] for u in zero["units"])
+            for key in ("batch_time_sum_s", "change_s"):
+                slowest = max(getattr(zero["local"][i], key), getattr(one["local"][i], key))
+                assert getattr(unit, key) == slowest
+            record = unit.record()
+            assert record["train_time_s"] == unit.batch_time_sum_s
+            assert record["mbt_s"] == unit.batch_time_sum_s / unit.batches
+            assert unit.ct_s == unit.batch_time_sum_s + unit.change_s
+        # The rank changes are timed: two scheduled changes (the second with the switch).
+        if algo == "drift-dagger":
+            assert all(u.change_s > 0 for u in zero["units"][:2])
+        assert zero["units"][-1].change_s == 0  # an online pass changes nothing
 
 
 def test_a_batch_that_does_not_divide_is_refused():
@@ -302,6 +305,12 @@ def test_torchrun_smoke_run_killed_resumes_to_the_uninterrupted_run(tmp_path, al
     )
     assert 0 <= summary["final_success_rate"] <= 1
     assert summary["sessions"][0]["world_size"] == 2
+    # The cumulative training time grows by each unit's training time at least (plus its
+    # rank changes), as the records of every process agreed.
+    ct = [0.0] + [r["ct_s"] for r in two]
+    for before, after, record in zip(ct[:-1], ct[1:], two, strict=True):
+        assert after - before >= record["train_time_s"] - 1e-9, record
+    assert summary["ct_s"] == ct[-1] > summary["ct_offline_s"] + summary["ct_online_s"]
 
     killed = tmp_path / "killed"
     kills = 0

@@ -61,8 +61,8 @@ def test_check_paths_compares_the_rule_with_the_fastest_path():
     rows = [cells for cells in rows if re.fullmatch(r"\d+x\d+", cells[2].strip())]  # layer rows
     assert len(rows) >= 10
     for cells in rows:
-        assert cells[-3].strip() in ("reference", "recompose", "split"), cells  # the rule
-        assert cells[-2].strip() in ("reference", "recompose", "split"), cells  # the fastest
+        assert cells[-3].strip() in ("reference", "recompose", "factored"), cells  # the rule
+        assert cells[-2].strip() in ("reference", "recompose", "factored"), cells  # the fastest
 
 
 def test_policy_step_goals_and_inference(tmp_path):

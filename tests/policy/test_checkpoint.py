@@ -56,7 +56,7 @@ def test_fresh_model_trains_on_after_restore():
     inputs = unet_inputs()
     fresh(*inputs).square().mean().backward()
     assert all(p.grad is not None for p in fresh.parameters())
-    dp.set_rank(fresh, 3)
+    dp.set_rank(fresh, 3, optimizer=None)
     with torch.no_grad():
         assert rel_err(fresh(*inputs), model(*inputs)) < 1e-12
 

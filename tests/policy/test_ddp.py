@@ -25,7 +25,7 @@ from torch.nn.parallel import DistributedDataParallel
 import drift_policy as dp
 from drift_policy import distributed
 from drift_policy.dagger.world import World
-from drift_policy.diffusion.ema import plain_copy
+from drift_policy.ema import plain_copy
 from tests.multiprocess import run_processes
 
 BATCH = 8  # the global batch

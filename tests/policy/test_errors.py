@@ -53,7 +53,7 @@ def test_rank_above_every_layer():
 def test_numpy_integers_are_ranks():
     np = pytest.importorskip("numpy")
     model = dp.modulate(make_unet())
-    dp.set_rank(model, np.int64(5))
+    dp.set_rank(model, np.int64(5), optimizer=None)
     assert max(r for r, _ in dp.ranks(model).values()) == 5
 
 
@@ -61,7 +61,8 @@ def test_modulating_twice():
     model = dp.modulate(make_unet())
     with pytest.raises(dp.AlreadyModulatedError, match="already holds adapted layers"):
         dp.modulate(model)
-    lora = dp.inject_lora(make_unet(), rank=2)
+    lora = make_unet()
+    dp.inject_lora(lora, rank=2)
     with pytest.raises(dp.AlreadyModulatedError):
         dp.modulate(lora)
     with pytest.raises(dp.AlreadyModulatedError):
@@ -103,7 +104,7 @@ def test_nan_weights_refuse_to_resplit():
     with torch.no_grad():
         model.mid[0].conv1[0].weight[0, 0, 0] = float("nan")
     with pytest.raises(dp.DriftPolicyError, match=r"'mid\.0\.conv1\.0'.*NaN"):
-        dp.set_rank(model, 3)
+        dp.set_rank(model, 3, optimizer=None)
 
 
 def test_bad_optimizer_arguments():

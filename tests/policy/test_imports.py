@@ -37,7 +37,7 @@ def test_the_adapter_imports_without_diffusers():
 PUBLIC = [
     "modulate", "set_rank", "max_rank", "demodulate", "ranks", "modulated_layers",
     "trainable_count", "inject_lora", "lora_layers", "merge_lora", "set_lora_rank",
-    "LoRALayer", "RankModulated", "rebind_optimizer", "Replacement", "Resplit", "RankSchedule",
+    "LoRALayer", "RankModulated", "rebind_optimizer", "Replacement", "RankSchedule",
     "RankScheduler", "reorthonormalize", "DriftPolicyError", "DriftPolicyWarning",
     "InvalidRankError", "NoModulatedLayerError", "AlreadyModulatedError",
     "UnsupportedLayerError", "ExcludePatternError", "OptimizerStateError", "ScheduleError",
@@ -47,17 +47,29 @@ PUBLIC = [
 
 def test_public_names():
     import drift_policy as dp
-    from drift_policy.diffusion import EMA, DiffusionPolicy, PolicyConfig  # noqa: F401
+    from drift_policy.diffusion import DiffusionPolicy, PolicyConfig  # noqa: F401
 
     missing = [name for name in PUBLIC if not hasattr(dp, name)]
     assert missing == []
     assert set(PUBLIC) <= set(dp.__all__)
-    assert dp.Resplit is dp.Replacement
+    assert dp.__version__ == "0.3.0"
     assert not hasattr(dp, "set_compute_path")  # a test and benchmark tool, not the API
-    # The old module paths the scheduler and the loop still import keep working.
-    from drift_policy.modulation.layer import Resplit
     from drift_policy.modulation.modulate import max_rank, set_rank  # noqa: F401
-    from drift_policy.modulation.spec import LayerSpec  # noqa: F401
-    from drift_policy.optim import rebind_optimizer  # noqa: F401
+    from drift_policy.modulation.rank_change import RankChange  # noqa: F401
+    from drift_policy.optim import NOT_GIVEN, rebind_optimizer  # noqa: F401
 
-    assert Resplit is dp.Replacement
+
+@pytest.mark.parametrize(
+    "code",
+    [
+        "from drift_policy import Resplit",  # now Replacement
+        "from drift_policy.adapted import Resplit",
+        "from drift_policy.modulation.layer import Resplit",
+        "import drift_policy.modulation.spec",  # now drift_policy.adapted.spec
+        "import drift_policy.modulation.split",  # now drift_policy.modulation.rank_change
+        "from drift_policy.modulation.paths import SplitWeight",  # now FactoredWeight
+    ],
+)
+def test_removed_names_are_gone(code):
+    with pytest.raises(ImportError):
+        exec(code, {})

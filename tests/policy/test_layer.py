@@ -11,7 +11,7 @@ from policy_helpers import make_unet, optimize, rel_err, unet_inputs
 from torch import nn
 
 import drift_policy as dp
-from drift_policy.modulation import split
+from drift_policy.modulation import svd
 
 
 def _layer(rank, shape=(12, 5, 3), seed=0):
@@ -81,7 +81,7 @@ def test_rank_is_clipped_per_layer_and_model_rank_out_of_range():
     net = nn.Sequential(nn.Conv1d(2, 6, 3), nn.Conv1d(6, 20, 3)).double()
     dp.modulate(net, rank=5)
     assert dp.ranks(net) == {"0": (5, 6), "1": (5, 18)}
-    dp.set_rank(net, 18)
+    dp.set_rank(net, 18, optimizer=None)
     assert dp.ranks(net) == {"0": (6, 6), "1": (18, 18)}
     with pytest.raises(dp.InvalidRankError, match="19"):
         dp.set_rank(net, 19)
@@ -119,7 +119,7 @@ def test_split_routes_match_a_full_svd(shape, rank, decay):
     sv = torch.logspace(0, -decay, k, dtype=torch.float64)
     w = (q1[:, :k] * sv) @ q2[:, :k].t()
     rank = min(rank, k - 1)
-    u, s, vh, frozen = split.split_dense(w, rank)
+    u, s, vh, frozen = svd.split_dense(w, rank)
     kept = ((u * s) @ vh).square().sum() / sv[:rank].square().sum()
     assert 0.9999 <= float(kept) <= 1 + 1e-12
     assert torch.allclose(s, sv[:rank], rtol=1e-4)
@@ -141,7 +141,7 @@ def test_float32_gram_route_keeps_factors_orthonormal(decay, orthonormal_atol):
     q1, _ = torch.linalg.qr(torch.randn(m, m, dtype=torch.float64))
     q2, _ = torch.linalg.qr(torch.randn(n, m, dtype=torch.float64))
     w = ((q1 * torch.logspace(0, -decay, m, dtype=torch.float64)) @ q2.t()).float()
-    u, s, vh, frozen = split.split_dense(w, rank)
+    u, s, vh, frozen = svd.split_dense(w, rank)
     eye = torch.eye(rank)
     assert (u.t() @ u - eye).abs().max() < orthonormal_atol
     assert (vh @ vh.t() - eye).abs().max() < orthonormal_atol
@@ -164,10 +164,10 @@ def test_gram_route_of_a_large_weight_matches_a_full_svd(shape):
     sv = torch.logspace(0, -3, k, dtype=torch.float64)
     w = (q1 * sv) @ q2.t()
     side = w if m <= n else w.t()
-    gram = split._lower_gram(side)
+    gram = svd._lower_gram(side)
     assert rel_err(gram.tril(), (side @ side.t()).tril()) < 1e-14
     rank = 400
-    u, s, vh, frozen = split.split_dense(w, rank)
+    u, s, vh, frozen = svd.split_dense(w, rank)
     assert rel_err(s, sv[:rank]) < 1e-10
     eye = torch.eye(rank, dtype=torch.float64)
     assert torch.allclose(u.t() @ u, eye, atol=1e-8) and torch.allclose(vh @ vh.t(), eye, atol=1e-8)
@@ -178,7 +178,7 @@ def test_gram_route_of_a_large_weight_matches_a_full_svd(shape):
 def test_rank_deficient_weights_fall_back_to_a_full_svd():
     w = torch.randn(20, 3, dtype=torch.float64) @ torch.randn(3, 40, dtype=torch.float64)
     for rank in (2, 6):  # subspace iteration, then the Gram route would divide by ~0
-        u, s, vh, frozen = split.split_dense(w, rank)
+        u, s, vh, frozen = svd.split_dense(w, rank)
         assert torch.isfinite(vh).all() and torch.isfinite(frozen).all()
         assert rel_err(frozen + (u * s) @ vh, w) < 1e-12
     zero = dp.modulate(nn.Conv1d(4, 8, 3), rank=2)
@@ -239,19 +239,19 @@ def test_canonical_signs_make_every_route_give_the_same_factors():
     q2, _ = torch.linalg.qr(torch.randn(n, n, dtype=torch.float64))
     w = (q1 * torch.logspace(0, -6, m, dtype=torch.float64)) @ q2[:, :m].t()
     routes = {
-        "range finder": split.split_dense(w, rank),
-        "exact": split._exact(w, rank),
-        "from rank 40": split.resplit(*split.split_dense(w, 40), rank),
-        "from rank 4": split.resplit(*split.split_dense(w, 4), rank),
+        "range finder": svd.split_dense(w, rank),
+        "exact": svd._exact(w, rank),
+        "from rank 40": svd.resplit(*svd.split_dense(w, 40), rank),
+        "from rank 4": svd.resplit(*svd.split_dense(w, 4), rank),
     }
     u, sigma, vh = torch.linalg.svd(w, full_matrices=False)
-    svd = split.canonical_signs(u[:, :rank], vh[:rank])
+    exact = svd.canonical_signs(u[:, :rank], vh[:rank])
     # One flipped triplet of ten is a relative error of 2 / sqrt(10) = 0.63; the iterative
     # routes agree with the SVD to about 1e-5 on this slowly decaying spectrum.
     for name, (u, s, vh, _) in routes.items():
         assert rel_err(s, sigma[:rank]) < 1e-8, name
-        assert rel_err(u, svd[0]) < 1e-3, name
-        assert rel_err(vh, svd[1]) < 1e-3, name
+        assert rel_err(u, exact[0]) < 1e-3, name
+        assert rel_err(vh, exact[1]) < 1e-3, name
 
 
 def _best_rank(w, r):

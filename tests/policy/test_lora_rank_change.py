@@ -13,7 +13,8 @@ import drift_policy as dp
 def _trained_lora_unet() -> tuple[torch.nn.Module, torch.optim.Optimizer]:
     """The (16, 32, 64) U-Net (layer ranks 3 to 64) with full-rank adapters, a few real Adam
     steps into training, so that every ``up`` is nonzero and has optimizer state."""
-    model = dp.inject_lora(make_unet(), rank=64)
+    model = make_unet()
+    dp.inject_lora(model, rank=64)
     opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=1e-2)
     inputs = unet_inputs()
     optimize(opt, lambda: model(*inputs).square().mean(), 3)

@@ -15,8 +15,8 @@ from policy_helpers import (
 from torch import nn
 
 import drift_policy as dp
+from drift_policy.adapted.spec import LayerSpec
 from drift_policy.diffusion.unet import ConditionalUnet1D
-from drift_policy.modulation.spec import LayerSpec
 
 
 @pytest.mark.parametrize("down_dims", [(16, 32), (16, 32, 64), (24, 48, 96)])
@@ -33,7 +33,7 @@ def test_reference_unet_outputs_preserved_through_random_rank_changes(down_dims)
     g = torch.Generator().manual_seed(7)
     for _ in range(12):
         rank = int(torch.randint(1, top + 1, (1,), generator=g))
-        dp.set_rank(model, rank)
+        dp.set_rank(model, rank, optimizer=None)
         assert all(r == min(rank, m) for r, m in dp.ranks(model).values())
         with torch.no_grad():
             assert rel_err(model(*inputs), y0) < 1e-12, rank
@@ -53,7 +53,7 @@ def test_float32_outputs_within_1e5_after_each_change_up_and_down():
     worst = 0.0
     previous = y0
     for rank in (64, 8, 100, 1, 128, 33, 2, 90, 5):
-        dp.set_rank(model, rank)
+        dp.set_rank(model, rank, optimizer=None)
         with torch.no_grad():
             y = model(*inputs)
         step_err = rel_err(y, previous)
@@ -74,7 +74,7 @@ def test_diffusers_unet1d_outputs_preserved():
     n_lin = sum(isinstance(m, nn.Linear) for m in make_diffusers_unet().modules())
     assert len(dp.modulated_layers(model)) == n_conv + n_lin
     for rank in (3, 17, 1, 32, 9):
-        dp.set_rank(model, rank)
+        dp.set_rank(model, rank, optimizer=None)
         with torch.no_grad():
             assert rel_err(model(x, t).sample, y0) < 1e-12
     plain = dp.demodulate(model)
@@ -89,7 +89,7 @@ def test_every_layer_setting_preserved():
         y0 = net(x)
     dp.modulate(net, layers=(nn.Conv1d, nn.ConvTranspose1d))
     for rank in (1, 5, 12, 24, 3):
-        dp.set_rank(net, rank)
+        dp.set_rank(net, rank, optimizer=None)
         with torch.no_grad():
             assert rel_err(net(x), y0) < 1e-12, rank
     plain = dp.demodulate(net)
@@ -237,7 +237,8 @@ def test_replacement_records_print_one_short_line_each():
     )
     back = dp.set_rank(model, 64, optimizer=opt)
     assert repr(back[0]).startswith("Replacement('down.0.0.conv1.0', rank 4 -> 15: u (16, 4)")
-    lora = dp.inject_lora(make_unet((16, 32, 64)), 8)
+    lora = make_unet((16, 32, 64))
+    dp.inject_lora(lora, 8)
     reinjected = dp.set_lora_rank(lora, 2, torch.optim.Adam(lora.parameters()))
     for record in (*changes, *back, *reinjected):
         text = repr(record)

@@ -344,3 +344,45 @@ def test_rank_change_without_optimizer_warns_once_per_model(recwarn):
     recwarn.clear()
     dp.set_rank(frozen, 4)
     assert not [w for w in recwarn if issubclass(w.category, dp.DriftPolicyWarning)]
+
+
+def _policy_warnings(recwarn):
+    return [w for w in recwarn if issubclass(w.category, dp.DriftPolicyWarning)]
+
+
+def test_optimizer_none_says_there_is_none_and_silences_the_warning(recwarn):
+    """A model loaded from a checkpoint to be re-modulated has no optimizer: optimizer=None
+    says so, and nothing warns. Leaving the argument out still warns (it was not said)."""
+    model = dp.modulate(make_unet())
+    model.load_state_dict(dp.modulate(make_unet(seed=3)).state_dict())
+    changes = dp.set_rank(model, 8, optimizer=None)
+    dp.reorthonormalize(model, optimizer=None)
+    dp.set_rank(model, 4, optimizer=None)
+    assert changes and not _policy_warnings(recwarn)
+    with pytest.warns(dp.DriftPolicyWarning, match="or optimizer=None if no optimizer holds"):
+        dp.set_rank(model, 6)
+
+
+def test_lora_rank_changes_follow_the_same_rule(recwarn):
+    model = make_unet()
+    dp.inject_lora(model, 8)  # before an optimizer exists: the usual order, silent
+    dp.set_lora_rank(model, 4, optimizer=None)
+    assert not _policy_warnings(recwarn)
+    with pytest.warns(dp.DriftPolicyWarning, match="set_lora_rank replaced"):
+        dp.set_lora_rank(model, 2)
+    recwarn.clear()
+    dp.merge_lora(model)  # the end of training: silent
+    assert not _policy_warnings(recwarn)
+
+
+def test_a_scheduler_without_an_optimizer_warns_unless_told_there_is_none(recwarn):
+    schedule = dp.RankSchedule("linear", r_max=64, r_min=4, total_epochs=2)
+    told = dp.modulate(make_unet())
+    silent = dp.RankScheduler(told, schedule, optimizer=None)
+    silent.start()
+    silent.step()
+    assert not _policy_warnings(recwarn)
+    with pytest.warns(dp.DriftPolicyWarning, match="set_rank replaced"):
+        unsaid = dp.RankScheduler(dp.modulate(make_unet()), schedule)
+        unsaid.start()
+        unsaid.step()

@@ -68,7 +68,7 @@ def test_paths_match_reference(name, needs_input_grad):
     # Without factor gradients, both ways of computing (recomposed or factorised) agree too.
     layer.path = "auto"
     for factorised in (False, True):
-        w = paths.SplitWeight(layer.w_frozen, layer.u, layer.s, layer.vh)
+        w = paths.FactoredWeight(layer.w_frozen, layer.u, layer.s, layer.vh)
         y = paths.frozen(layer.spec, x, w, layer.bias, None, factorised)
         assert rel_err(y, y_ref) < 1e-12, factorised
         if needs_input_grad:
@@ -87,7 +87,7 @@ def test_gradients_against_finite_differences(name):
     for path in paths.PATHS:
 
         def f(x, u, s, vh, b, path=path):
-            return paths.train(path, spec, x, paths.SplitWeight(frozen, u, s, vh), b, None)
+            return paths.train(path, spec, x, paths.FactoredWeight(frozen, u, s, vh), b, None)
 
         args = (
             x,
@@ -126,7 +126,7 @@ def test_the_rule_counts_the_multiply_adds_each_path_makes(layer, shape, rank, n
 def test_the_rule_picks_what_the_shapes_favour():
     """Large, short, low rank: no recomposition; small and long: the plain layer's kernels."""
     wide = dp.modulate(nn.Conv1d(1024, 1024, 5, padding=2), rank=32)
-    assert wide.choose_path(torch.empty(64, 1024, 4, requires_grad=True)) == "split"
+    assert wide.choose_path(torch.empty(64, 1024, 4, requires_grad=True)) == "factored"
     long = dp.modulate(nn.Conv1d(32, 32, 5, padding=2), rank=16)
     assert long.choose_path(torch.empty(64, 32, 16, requires_grad=True)) == "reference"
     middle = dp.modulate(nn.Conv1d(256, 256, 5, padding=2), rank=64)

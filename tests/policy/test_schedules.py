@@ -143,7 +143,8 @@ def test_scheduler_rejects_r_max_above_the_model():
 
 
 def test_scheduler_with_lora_merges_and_reinjects():
-    model = dp.inject_lora(make_unet(), rank=32)
+    model = make_unet()
+    dp.inject_lora(model, rank=32)
     opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=1e-3)
     scheduler = dp.RankScheduler(
         model, RankSchedule("linear", 32, 4, 2), optimizer=opt, method="lora"

@@ -156,7 +156,7 @@ def test_trainable_model_after_inference_mode_trains():
 def test_set_rank_inside_inference_mode_leaves_trainable_tensors():
     model, run = _ours()
     with torch.inference_mode():
-        dp.set_rank(model, 3)
+        dp.set_rank(model, 3, optimizer=None)
     assert not any(p.is_inference() for p in model.parameters())
     run(model).square().mean().backward()
     assert all(p.grad is not None for p in model.parameters())

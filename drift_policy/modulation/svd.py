@@ -1,4 +1,6 @@
-"""Splitting a weight matrix W (m x n) into its top-r singular triplets and the frozen rest.
+"""The numerics of a rank change: a weight matrix W (m x n) split into its top-r singular
+triplets and the frozen rest (used by :mod:`drift_policy.modulation.rank_change`, which states
+what a rank change guarantees).
 
 Every route ends in an exact residual, ``W_frozen = W - U diag(s) Vh``, so the layer's function
 is preserved up to float rounding whatever the accuracy of the triplets. What the accuracy
@@ -30,8 +32,8 @@ the exact top-r energy ``sum(sigma_i^2, i <= r)``.
 Every route computes the factor of the longer side from the weight and the factor of the
 shorter side: ``Vh = diag(1/s) U^T W`` for a wide ``W`` (m <= n), ``U = W Vh^T diag(1/s)`` for
 a tall one. So the new long-side factor is the old trainable part's share plus the frozen
-part's, which is how the optimizer's moment maps (:mod:`drift_policy.optim.transport`) carry
-it without a product along the long side.
+part's, which is what lets the moment maps carry it without a product along the long side (the
+contract of :class:`~drift_policy.modulation.rank_change.RankChange`).
 
 Large products run in the weight's dtype (float16/bfloat16 in float32); the small k x k
 problems of the subspace iteration run in float64. The range finder's Gaussian matrix comes
