@@ -17,9 +17,10 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 VISION_BIN := $(VISION_VENV)/bin
 VISION_STAMP := $(VISION_VENV)/.installed
+DOCS_STAMP := $(VENV)/.docs-installed
 
-.PHONY: venv venv-vision test test-fast test-vision lint format demo expert-demo bench bench-rank \
-	clean
+.PHONY: venv venv-vision test test-fast test-vision lint format docs demo expert-demo bench \
+	bench-rank clean
 
 $(STAMP): pyproject.toml Makefile
 	$(PYTHON) -m venv $(VENV)
@@ -61,9 +62,21 @@ format: $(STAMP)
 	$(BIN)/ruff format .
 	$(BIN)/ruff check --fix .
 
-## The main job, short: DRIFT-DAgger on pick and place (a few minutes on a CPU), metrics table.
+$(DOCS_STAMP): $(STAMP)
+	$(BIN)/python -m pip install -q -e ".[docs]"
+	touch $(DOCS_STAMP)
+
+## The docs site (docs/, mkdocs.yml, the API reference from the docstrings) into build/site;
+## --strict: any warning (a broken link, a docstring mkdocstrings cannot place) fails it.
+docs: $(DOCS_STAMP)
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict
+
+## The main job, short: DRIFT-DAgger on pick and place, the demo preset (about 6 minutes on one
+## free core of a 2-core AMD EPYC; longer on a busy machine), its figures, and two videos of
+## the final policy, the final evaluation's successes first.
 demo: $(STAMP)
-	$(BIN)/python examples/dagger.py --algo drift-dagger --preset demo --threads 1 --out runs
+	$(BIN)/python examples/dagger.py --algo drift-dagger --preset demo --threads 1 --out runs \
+		--video-choice successes-first
 
 ## A headless rollout of the scripted expert, written to an mp4.
 expert-demo: $(STAMP)
@@ -73,7 +86,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/env_speed.py
 
 ## The DAgger training step, rank-modulated against plain, at the cpu and cpu-large presets'
-## U-Nets (minutes on one CPU core; README "Performance").
+## U-Nets (minutes on one CPU core; docs/performance.md).
 bench-rank: $(STAMP)
 	$(BIN)/python benchmarks/policy_step.py --preset unet-32 unet-128
 

@@ -32,10 +32,20 @@ def check_keywords(owner: str, kwargs: Mapping[str, Any], valid: Sequence[str]) 
     if unknown:
         hints = []
         for name in unknown:
-            close = difflib.get_close_matches(name, valid, n=1)
-            hints.append(f"{name!r} (did you mean {close[0]!r}?)" if close else repr(name))
+            close = _closest(name, valid)
+            hints.append(f"{name!r} (did you mean {close!r}?)" if close else repr(name))
         raise UnknownKeywordError(
             f"{owner} got unknown keyword argument(s) {', '.join(hints)}; "
             f"the valid keywords are ({', '.join(valid)})"
         )
     return dict(kwargs)
+
+
+def _closest(name: str, valid: Sequence[str]) -> str | None:
+    """The valid keyword ``name`` most likely meant: a close spelling, else the only one it
+    abbreviates (``obs`` for ``obs_type``)."""
+    close = difflib.get_close_matches(name, valid, n=1)
+    if close:
+        return close[0]
+    longer = [v for v in valid if v.startswith(name)] if len(name) >= 3 else []
+    return longer[0] if len(longer) == 1 else None

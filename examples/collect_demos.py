@@ -14,7 +14,7 @@ noise: they line up within millimetres and a few degrees before they grasp, one 
 of the gripper's Euler angles is pi rad, and the env's velocity feed-forward turns a jump
 between two successive targets into a larger servo step. Measured over 100 stored episodes:
 s = 0.005 gives success rates of 0.96 (pick and place) and 0.74 (microwave); at s = 0.01 pick
-and place fails every time (README.md has the table).
+and place fails every time (docs/environments.md has the table).
 
 Failed episodes: by default they are discarded and collection goes on with the next seed
 until ``--episodes`` successful ones are stored (at most ``--max-attempts`` tries); with
@@ -24,30 +24,28 @@ each episode records its seed and attempt number.
 
 Seeds: the DAgger example keeps demonstrations on seeds 0 .. 9999, apart from its online
 rollouts (10000 and up) and its validation and test evaluations (100000 and 200000 up; see
-``drift_policy.dagger.seeds``). :func:`collect` is the collection loop that
-``examples/dagger.py`` uses too.
+``drift_policy.dagger.seeds``). The collection loop is
+:func:`drift_envs.data.collect_expert_episodes`, which the DAgger runs' demonstration cache
+uses too.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any, Literal
 
-import cli
+import tyro
 
-if TYPE_CHECKING:
-    import gymnasium as gym
+from drift_experiments.settings import Task
 
-    from drift_envs.data import EpisodeDataset
-
-Task = Literal["pick_place", "microwave"]  # drift_envs.TASKS (a test keeps the two equal)
 ObsType = Literal["pixels_agent_pos", "pixels", "state"]
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(frozen=True)
 class Args:
+    """What to collect, how, and where."""
+
     task: Task = "pick_place"
     """the task (drift_envs.TASKS)"""
     episodes: int = 100
@@ -68,150 +66,15 @@ class Args:
     keep_failed: bool = False
     """store failed episodes too (otherwise they are discarded and collection goes on)"""
     max_attempts: int | None = None
-    """give up after this many episodes (none: 2 * episodes + 10)"""
+    """give up after this many episodes (None: 2 * episodes + 10)"""
     video: int = 0
     """how many of the first attempts to write as mp4 files next to the dataset (a count,
     not a path: OUT_STEM_000.mp4, ...)"""
     overwrite: bool = False
-    """replace an existing dataset at --out"""
+    """replace an existing dataset at --out (without it, an existing dataset is an error and
+    nothing is written)"""
     progress: bool = True
     """show a progress bar"""
-
-
-def parse_args(argv: list[str] | None = None) -> Args:
-    return cli.parse(Args, argv, __doc__.split("\n\n")[0])
-
-
-@dataclasses.dataclass(frozen=True)
-class Collection:
-    """What a collection did."""
-
-    attempts: int
-    successes: int
-    stored: int
-    stored_steps: int
-
-    @property
-    def success_rate(self) -> float:
-        return self.successes / self.attempts if self.attempts else 0.0
-
-
-def collect(
-    env: gym.Env,
-    dataset: EpisodeDataset,
-    episodes: int,
-    first_seed: int = 0,
-    keep_failed: bool = False,
-    max_attempts: int | None = None,
-    action_noise: float = 0.0,
-    video_path: Callable[[int], Path | None] | None = None,
-    progress: bool = True,
-    desc: str = "demonstrations",
-) -> Collection:
-    """The expert's episodes from ``reset(seed=first_seed + k)`` into ``dataset`` until it
-    holds ``episodes`` more (failed ones only with ``keep_failed``) or ``max_attempts``
-    (default ``2 * episodes + 10``) attempts were made. ``video_path(attempt)`` names an mp4
-    for an attempt to film (None: not filmed); the env must render then."""
-    import numpy as np
-    from tqdm import tqdm
-
-    import drift_envs
-    from drift_envs.data import EpisodeRecorder
-    from drift_envs.video import EpisodeVideo
-
-    expert, recorder = drift_envs.make_expert(env), EpisodeRecorder(env)
-    noise = np.random.default_rng(first_seed)
-    limit = 2 * episodes + 10 if max_attempts is None else max_attempts
-    attempts = successes = stored = steps = 0
-    with tqdm(total=episodes, desc=desc, unit="episode", disable=not progress) as bar:
-        while stored < episodes and attempts < limit:
-            seed = first_seed + attempts
-            recorder.reset(seed=seed)
-            expert.reset()
-            path = video_path(attempts) if video_path is not None else None
-            video = EpisodeVideo(path) if path is not None else None
-            while not recorder.done:
-                if video is not None and len(recorder) % 2 == 0:
-                    video.capture(env)
-                label = expert.act()
-                action = label
-                if action_noise:
-                    action = label + noise.normal(0.0, action_noise, label.shape)
-                    action = np.clip(action, -1.0, 1.0).astype(np.float32)
-                recorder.step(action, label=label, is_expert_label=True)
-            episode = recorder.episode(attrs={"seed": seed, "attempt": attempts})
-            if video is not None:
-                video.capture(env)
-                video.close()
-            attempts += 1
-            successes += episode.success
-            keep = episode.success or keep_failed
-            if keep:
-                dataset.append(episode)
-                stored += 1
-                steps += len(episode)
-            # The postfix first, then the count, so that one refresh shows both up to date.
-            rate = f"{successes / attempts:.2f}"
-            bar.set_postfix(success_rate=rate, attempts=attempts, refresh=False)
-            if keep:
-                bar.update(1)
-            else:
-                bar.refresh()
-    return Collection(attempts, successes, stored, steps)
-
-
-def cached(
-    path: Path,
-    env_id: str,
-    env_kwargs: dict[str, Any],
-    episodes: int,
-    keep_failed: bool = False,
-    max_attempts: int | None = None,
-    progress: bool = True,
-) -> EpisodeDataset:
-    """A dataset of at least ``episodes`` expert episodes (seeds 0, 1, ...) at ``path``,
-    collected there on first use (failed ones only with ``keep_failed``) and reused after.
-
-    Written aside and renamed, so runs started side by side never see half a dataset.
-    """
-    import os
-    import shutil
-
-    import gymnasium as gym
-
-    from drift_envs.data import EpisodeDataset
-
-    if path.exists():
-        dataset = EpisodeDataset.open(path)
-        if len(dataset) < episodes:
-            raise ValueError(f"{path} holds {len(dataset)} episodes, fewer than {episodes}")
-        print(f"demonstrations: {episodes} of the {len(dataset)} episodes cached in {path}")
-        return dataset
-    staging = path.with_name(f".{path.name}.{os.getpid()}.collecting")
-    env = gym.make(env_id, **env_kwargs)
-    dataset = EpisodeDataset.create(
-        staging,
-        env_id=env_id,
-        env_kwargs=env_kwargs,
-        overwrite=True,
-        metadata={
-            "source": "scripted expert, examples/collect_demos.py",
-            "failed_episodes": "kept" if keep_failed else "discarded",
-        },
-    )
-    result = collect(env, dataset, episodes, 0, keep_failed, max_attempts, progress=progress)
-    dataset.update_metadata(collection={**dataclasses.asdict(result), "first_seed": 0})
-    dataset.close()
-    env.close()
-    if result.stored < episodes:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise RuntimeError(f"the expert succeeded only {result.stored} times in {result.attempts}")
-    try:
-        os.rename(staging, path)
-        print(f"demonstrations: {episodes} episodes collected into {path}")
-    except OSError:  # another run finished the same collection first
-        shutil.rmtree(staging, ignore_errors=True)
-    return EpisodeDataset.open(path)
 
 
 def main(args: Args) -> dict[str, Any]:
@@ -220,7 +83,7 @@ def main(args: Args) -> dict[str, Any]:
     import gymnasium as gym
 
     import drift_envs
-    from drift_envs.data import EpisodeDataset
+    from drift_envs.data import EpisodeDataset, collect_expert_episodes
 
     env_id = drift_envs.TASKS[args.task]
     env_kwargs = {"obs_type": args.obs_type, "width": args.width, "height": args.height}
@@ -243,7 +106,7 @@ def main(args: Args) -> dict[str, Any]:
     def video_path(attempt: int) -> Path | None:
         return out.with_name(f"{out.stem}_{attempt:03d}.mp4") if attempt < args.video else None
 
-    result = collect(
+    result = collect_expert_episodes(
         env,
         dataset,
         args.episodes,
@@ -273,4 +136,4 @@ def main(args: Args) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    main(parse_args())
+    main(tyro.cli(Args, description=__doc__.split("\n\n")[0]))

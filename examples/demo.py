@@ -9,36 +9,35 @@ The video shows the fixed ``overview`` camera next to the arm camera's ``viewpoi
 
 from __future__ import annotations
 
-import argparse
 from dataclasses import dataclass
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+import tyro
 
 import drift_envs
 from drift_envs.video import EpisodeVideo
 
 
-@dataclass
+@dataclass(frozen=True)
 class Args:
+    """Which episodes to film, and how."""
+
     seed: int = 0
+    """reset seed of the first episode (episode k resets with seed + k)"""
     episodes: int = 1
+    """how many episodes to film, one after the other, into one video"""
     out: str = "runs/demo.mp4"
-    pretty: bool = False  # shadows and multisampling (slower under software rendering)
-    frame_every: int = 2  # keep every n-th control step (50 Hz / 2 = 25 fps)
+    """the mp4 file to write"""
+    pretty: bool = False
+    """render shadows and multisampling (slower under software rendering)"""
+    frame_every: int = 2
+    """keep every n-th control step as a frame (50 Hz / 2 = 25 fps)"""
 
-
-def parse_args(argv: list[str] | None = None) -> Args:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    defaults = Args()
-    parser.add_argument("--seed", type=int, default=defaults.seed)
-    parser.add_argument("--episodes", type=int, default=defaults.episodes)
-    parser.add_argument("--out", default=defaults.out)
-    parser.add_argument("--pretty", action="store_true")
-    parser.add_argument("--frame-every", type=int, default=defaults.frame_every)
-    ns = parser.parse_args(argv)
-    return Args(ns.seed, ns.episodes, ns.out, ns.pretty, ns.frame_every)
+    def __post_init__(self) -> None:
+        if self.episodes < 1 or self.frame_every < 1:
+            raise ValueError(f"episodes and frame_every must be >= 1, got {self}")
 
 
 def main(args: Args) -> list[bool]:
@@ -73,4 +72,4 @@ def main(args: Args) -> list[bool]:
 
 
 if __name__ == "__main__":
-    main(parse_args())
+    main(tyro.cli(Args, description=__doc__.splitlines()[0]))

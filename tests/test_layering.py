@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("drift_envs", "drift_policy")
+PACKAGES = ("drift_envs", "drift_policy", "drift_experiments")
 
 
 def _module_name(path: Path) -> str:
@@ -169,6 +169,8 @@ def test_no_import_cycles() -> None:
 # (importing module prefix, forbidden import prefix, why)
 FORBIDDEN = [
     ("drift_policy", "drift_envs", "drift_policy works with any environment"),
+    ("drift_policy", "drift_experiments", "the library knows nothing of the application"),
+    ("drift_envs", "drift_experiments", "the library knows nothing of the application"),
     ("drift_envs", "drift_policy", "the environments do not need the policy side"),
     ("drift_envs", "torch", "the environments do not need torch"),
     ("drift_envs.tasks", "drift_envs.experts", "tasks do not know their experts"),
@@ -187,6 +189,8 @@ FORBIDDEN = [
 # (module, forbidden import prefix, why): also through our modules that it imports.
 FORBIDDEN_TRANSITIVELY = [
     ("drift_envs.ik.placo_backend", "mink", "the placo backend loads without mink"),
+    ("drift_experiments.settings", "torch", "a command line parses without torch"),
+    ("drift_experiments.settings", "mujoco", "a command line parses without MuJoCo"),
 ]
 
 

@@ -1,25 +1,12 @@
-"""Helpers for the DAgger tests: the example scripts as modules, and a scripted expert whose
-next action the learner can read before the gate compares the two."""
+"""Helpers for the DAgger tests: a scripted expert whose next action the learner can read
+before the gate compares the two."""
 
 from __future__ import annotations
-
-import sys
-from types import ModuleType
 
 import gymnasium as gym
 import numpy as np
 
 import drift_envs
-from tests.envs.helpers import EXAMPLES
-from tests.envs.helpers import load_example as _load
-
-
-def load_example(name: str) -> ModuleType:
-    """``examples/<name>.py`` as a module; the examples import each other as scripts do
-    (their folder on ``sys.path``, as Python puts it there for ``python examples/x.py``)."""
-    if str(EXAMPLES) not in sys.path:
-        sys.path.insert(0, str(EXAMPLES))
-    return _load(name)
 
 
 class PeekingExpert:

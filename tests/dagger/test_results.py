@@ -1,17 +1,20 @@
 """Metrics, summary and tables on synthetic run folders with known answers: task duration
 (MSD) over all episodes and over successes, grouping by the full variant, the spread
-convention."""
+convention (``drift_experiments.report``, and ``examples/plot_results.py`` that writes it)."""
 
 from __future__ import annotations
 
 import json
 import math
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
+from drift_experiments import report
 from drift_policy.dagger import MetricsLog, read_metrics, summarize, task_durations
-from tests.dagger.helpers import load_example
+from tests.envs.helpers import EXAMPLES
 
 
 def _records(
@@ -65,8 +68,7 @@ def test_summary_reports_task_duration_over_all_episodes_and_over_successes(tmp_
     assert none.success.mean is None and none.all.mean == 500 and none.all.std == 0.0
 
 
-def test_table_groups_by_full_variant_with_sample_std(tmp_path, capsys):
-    plot = load_example("plot_results")
+def test_table_groups_by_full_variant_with_sample_std(tmp_path):
     runs = [
         # Two decays of the same algorithm: never averaged into one row.
         ("a0", "drift-dagger", [True, True], [100, 200], 10.0, 400),
@@ -80,11 +82,11 @@ def test_table_groups_by_full_variant_with_sample_std(tmp_path, capsys):
         for name, variant, s, d, ct, n in runs
     ]
     old = _run_folder(tmp_path, "old", None, _records("bc", [True, True], [100, 100], 12.0, 900))
-    groups = plot.group_runs([*folders, old, tmp_path / "not-a-run"])
+    groups = report.group_runs([*folders, old, tmp_path / "not-a-run"])
     assert {k: len(v) for k, v in groups.items()} == {
         "bc": 1, "drift-dagger": 2, "drift-dagger-decay=linear": 2, "hg-dagger": 1,
     }  # fmt: skip
-    table = plot.comparison_table(groups)
+    table = report.comparison_table(groups)
     rows = {line.split(" | ")[0].strip("| "): line.split(" | ") for line in table.splitlines()[2:6]}
     header = table.splitlines()[0].strip("| ").split(" | ")
     col = {name: header.index(name) for name in header}
@@ -100,16 +102,20 @@ def test_table_groups_by_full_variant_with_sample_std(tmp_path, capsys):
     assert b[col["labels / bc"]] == f"{(1800 + 2000) / 2 / 1900:.3f}"
     assert rows["hg-dagger"][col["final success"]] == "1.00"  # one run: no spread
     assert "sample standard deviation over the runs (seeds)" in table
-    written = plot.main(plot.Args(run_dirs=[str(f) for f in folders], out=str(tmp_path / "p")))
-    assert {p.name for p in written} == {
+    # The script, as a user runs it.
+    done = subprocess.run(
+        [sys.executable, str(EXAMPLES / "plot_results.py"), *map(str, folders),
+         "--out", str(tmp_path / "p")],
+        capture_output=True, text=True,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert {p.name for p in (tmp_path / "p").iterdir()} == {
         "success_vs_labels.png", "batch_time.png", "loss.png", "rank.png", "comparison.md",
     }  # fmt: skip
-    assert capsys.readouterr().out.count("| drift-dagger-decay=linear |") == 1
+    assert done.stdout.count("| drift-dagger-decay=linear |") == 1
 
 
 def test_runs_of_two_tasks_or_presets_are_never_one_row(tmp_path):
-    plot = load_example("plot_results")
-
     def folder(group: str, variant: str, ct: float) -> Path:
         task, obs, preset = group.split("-")
         path = _run_folder(tmp_path / group, f"{variant}-s0", variant, _records(
@@ -125,13 +131,13 @@ def test_runs_of_two_tasks_or_presets_are_never_one_row(tmp_path):
         folder("pick_place-state-cpu", "hg-dagger", 5.0),
         folder("microwave-state-cpu", "hg-dagger", 20.0),
     ]
-    groups = plot.group_runs(folders)
+    groups = report.group_runs(folders)
     assert {k: len(v) for k, v in groups.items()} == {
         "pick_place-state-cpu/drift-dagger": 1, "microwave-state-cpu/drift-dagger": 1,
         "pick_place-state-smoke/drift-dagger": 1, "pick_place-state-cpu/hg-dagger": 1,
         "microwave-state-cpu/hg-dagger": 1,
     }  # fmt: skip
-    table = plot.comparison_table(groups)
+    table = report.comparison_table(groups)
     header = table.splitlines()[0].strip("| ").split(" | ")
     rows = {line.split(" | ")[0].strip("| "): line.split(" | ") for line in table.splitlines()[2:7]}
     ratio = header.index("CT / hg-dagger")
@@ -140,4 +146,4 @@ def test_runs_of_two_tasks_or_presets_are_never_one_row(tmp_path):
     assert rows["microwave-state-cpu/drift-dagger"][ratio] == "1.500"
     assert rows["pick_place-state-smoke/drift-dagger"][ratio] == "-"
     # One group: rows are named by the variant alone.
-    assert set(plot.group_runs(folders[:1] + folders[3:4])) == {"drift-dagger", "hg-dagger"}
+    assert set(report.group_runs(folders[:1] + folders[3:4])) == {"drift-dagger", "hg-dagger"}

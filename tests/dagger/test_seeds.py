@@ -1,5 +1,5 @@
 """The seed split: demonstration, online, validation and test seeds never meet, for any
-training seed and any preset of examples/dagger.py."""
+training seed and any preset of drift_experiments."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import itertools
 
 import pytest
 
+from drift_experiments import PRESETS
 from drift_policy.dagger import DaggerConfig, seeds
-from tests.dagger.helpers import load_example
 
 
 def _bands(seed: int, iterations: int, episodes: int, demo_attempts: int) -> dict[str, set[int]]:
@@ -22,9 +22,8 @@ def _bands(seed: int, iterations: int, episodes: int, demo_attempts: int) -> dic
 
 @pytest.mark.parametrize("preset", ["smoke", "demo", "cpu", "cpu-large", "paper"])
 def test_the_bands_of_every_preset_and_training_seed_are_disjoint(preset):
-    dagger = load_example("dagger")
-    p = dagger.PRESETS[preset]
-    attempts = dagger.demo_attempts(p)
+    p = PRESETS[preset]
+    attempts = p.demo_attempts()
     online_of_all_seeds: set[int] = set()
     for seed in range(seeds.MAX_TRAINING_SEED + 1):
         seeds.check_disjoint(seed, p.online_iterations, p.eval_episodes, attempts)

@@ -3,10 +3,7 @@ expert rollouts)."""
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
-from types import ModuleType
 
 import gymnasium as gym
 import mujoco
@@ -29,16 +26,6 @@ def make_env(ik_backend: str = "mink", **kwargs) -> PickPlaceEnv:
 
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
-
-
-def load_example(name: str) -> ModuleType:
-    """The script ``examples/<name>.py`` as a module (its ``main`` and ``parse_args``)."""
-    spec = importlib.util.spec_from_file_location(name, EXAMPLES / f"{name}.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module  # dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
 
 
 def hold_action(env: PickPlaceEnv) -> np.ndarray:

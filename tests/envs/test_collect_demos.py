@@ -1,26 +1,37 @@
-"""examples/collect_demos.py: expert demonstrations into a dataset, failed ones handled as told,
-a progress bar whose postfix is up to date, the shared collection function."""
+"""Expert demonstrations into a dataset (examples/collect_demos.py, run as a user runs it, and
+drift_envs.data.collect_expert_episodes under it): failed ones handled as told, a progress bar
+whose postfix is up to date."""
 
 from __future__ import annotations
 
 import re
+import subprocess
+import sys
+from pathlib import Path
 
 import gymnasium as gym
 import imageio.v2 as imageio
 import numpy as np
 
-from drift_envs.data import EpisodeDataset
-from tests.dagger.helpers import load_example
+from drift_envs.data import EpisodeDataset, collect_expert_episodes
+
+SCRIPT = Path(__file__).resolve().parents[2] / "examples" / "collect_demos.py"
 
 
-def test_collects_successful_demonstrations_with_a_video(tmp_path, capsys):
-    collect = load_example("collect_demos")
+def collect_demos(*argv: str) -> str:
+    """The script's standard output; a failure shows its standard error."""
+    done = subprocess.run([sys.executable, str(SCRIPT), *argv], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return done.stdout
+
+
+def test_collects_successful_demonstrations_with_a_video(tmp_path):
     out = tmp_path / "demos.zarr"
     argv = ["--task", "pick_place", "--episodes", "3", "--out", str(out), "--video", "1"]
-    summary = collect.main(collect.parse_args([*argv, "--width", "32", "--height", "32"]))
-    assert summary["attempts"] == 3 and summary["success_rate"] == 1.0
-    assert "success rate 1.00 (3/3 attempts)" in capsys.readouterr().out
+    printed = collect_demos(*argv, "--width", "32", "--height", "32", "--no-progress")
+    assert "success rate 1.00 (3/3 attempts)" in printed
     dataset = EpisodeDataset.open(out)
+    assert dataset.metadata["collection"]["success_rate"] == 1.0
     assert len(dataset) == 3 and dataset.successes.all()
     assert dataset.env_id == "DriftMVS-PickPlace-v0"
     assert dataset.env_kwargs == {"obs_type": "pixels_agent_pos", "width": 32, "height": 32}
@@ -38,15 +49,14 @@ def test_collects_successful_demonstrations_with_a_video(tmp_path, capsys):
 
 
 def test_failed_episodes_are_kept_when_told_and_labels_are_the_experts(tmp_path):
-    collect = load_example("collect_demos")
     out = tmp_path / "noisy.zarr"
-    args = collect.Args(
-        task="microwave", episodes=1, out=str(out), obs_type="state", action_noise=0.3,
-        keep_failed=True, progress=False,
+    collect_demos(
+        "--task=microwave", "--episodes=1", f"--out={out}", "--obs-type=state",
+        "--action-noise=0.3", "--keep-failed", "--no-progress",
     )  # fmt: skip
-    summary = collect.main(args)
-    assert summary == {**summary, "attempts": 1, "successes": 0, "stored": 1}
     dataset = EpisodeDataset.open(out)
+    summary = dataset.metadata["collection"]
+    assert summary == {**summary, "attempts": 1, "successes": 0, "stored": 1}
     assert dataset.metadata["failed_episodes"] == "kept"
     assert not dataset.successes[0] and dataset[0].attrs["truncated"]
     actions = dataset.read(0, "actions")
@@ -59,12 +69,11 @@ def test_failed_episodes_are_kept_when_told_and_labels_are_the_experts(tmp_path)
 
 
 def test_the_progress_bar_shows_each_episode_with_its_own_attempt_count(tmp_path, capsys):
-    collect = load_example("collect_demos")
     env = gym.make("DriftMVS-PickPlace-v0", obs_type="state", max_episode_steps=125)
     dataset = EpisodeDataset.create(tmp_path / "d.zarr", env_id="DriftMVS-PickPlace-v0")
     # Cut at 125 steps the expert fails on some seeds (0 and 3 take 126 and 127 steps): the
     # attempts run ahead of the stored count.
-    result = collect.collect(env, dataset, 3, keep_failed=False, max_attempts=12)
+    result = collect_expert_episodes(env, dataset, 3, keep_failed=False, max_attempts=12)
     env.close()
     assert result.stored == len(dataset) == 3 and result.attempts > 3
     frames = re.split(r"[\r\n]", capsys.readouterr().err)

@@ -2,17 +2,24 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+from pathlib import Path
+
 import imageio.v2 as imageio
 
-from tests.envs.helpers import load_example
+SCRIPT = Path(__file__).resolve().parents[2] / "examples" / "demo.py"
 
 
-def test_demo_writes_a_video_and_reports_success(tmp_path, capsys):
-    demo = load_example("demo")
+def test_demo_writes_a_video_and_reports_success(tmp_path):
     out = tmp_path / "demo.mp4"
-    successes = demo.main(demo.parse_args(["--out", str(out), "--seed", "3"]))
-    assert successes == [True]
-    assert "success rate 1.00" in capsys.readouterr().out
+    done = subprocess.run(
+        [sys.executable, str(SCRIPT), "--out", str(out), "--seed", "3"],
+        capture_output=True, text=True,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "episode 0 (seed 3): success=True" in done.stdout
+    assert "success rate 1.00" in done.stdout
     frames = [frame for frame in imageio.get_reader(out)]
     assert 40 < len(frames) < 250  # every second step of a 100-500 step episode
     # The 480 x 360 overview and the 120 x 90 viewpoint scaled 4x.

@@ -222,6 +222,12 @@ def test_an_unknown_keyword_is_named_and_the_valid_ones_listed(env_id):
     assert {"obs_type", "action_space", "width", "ik_backend", "look_at_offset"} <= set(valid)
     with pytest.raises(UnknownKeywordError, match="'obstype' \\(did you mean 'obs_type'\\?\\)"):
         gym.make(env_id, obstype="state")
+    # An abbreviation of exactly one keyword names it too.
+    with pytest.raises(UnknownKeywordError, match="'obs' \\(did you mean 'obs_type'\\?\\)"):
+        gym.make(env_id, obs="state")
+    with pytest.raises(UnknownKeywordError, match="'xyz'") as info:
+        gym.make(env_id, xyz=1)  # nothing close: no guess
+    assert "did you mean" not in str(info.value)
 
 
 def test_the_docstring_table_lists_every_keyword():

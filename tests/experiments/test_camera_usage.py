@@ -1,4 +1,4 @@
-"""examples/camera_usage.py: camera travel counted for whoever acted, in metres."""
+"""The camera-usage report: camera travel counted for whoever acted, in metres."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 
 from drift_envs.data import Episode, EpisodeDataset
 from drift_envs.spaces import AGENT_POS
-from tests.dagger.helpers import load_example
+from drift_experiments.camera_usage import CameraUsageSettings, camera_usage
 
 STEPS = 21
 
@@ -42,8 +42,7 @@ def test_travel_is_split_by_controller_and_in_metres(tmp_path):
     with EpisodeDataset.create(run / "online.zarr", env_id="DriftMVS-PickPlace-v0") as data:
         data.append(episode)
         data.append(episode)
-    camera_usage = load_example("camera_usage")
-    report = camera_usage.main(camera_usage.parse_args([str(run)]))["online"]
+    report = camera_usage(CameraUsageSettings(run=str(run)))["online"]
     learner, expert = report["learner"], report["expert"]
     assert learner["steps"] == 20 and expert["steps"] == 20  # 10 moves each, two episodes
     assert learner["travel_m_per_100_steps"] == pytest.approx(1.0, rel=1e-5)  # 1 cm a step

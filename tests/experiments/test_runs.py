@@ -1,9 +1,11 @@
-"""examples/dagger.py end to end on the smoke preset: every algorithm, the metrics file, the
-summary, pixel observations, resuming (a run killed with SIGKILL and restarted; display
-options that do not block a resume; --fresh), and the command line itself."""
+"""DAgger runs end to end on the smoke preset (drift_experiments.run): every algorithm, the
+metrics file, the summary and its provenance, pixel observations, videos and plots, resuming
+(a run killed with SIGKILL and restarted; output options that do not block a resume;
+--fresh), and the command line itself."""
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import os
@@ -11,7 +13,6 @@ import signal
 import subprocess
 import sys
 import time
-from fractions import Fraction
 from pathlib import Path
 
 import imageio.v2 as imageio
@@ -21,23 +22,20 @@ import torch
 
 import drift_envs
 from drift_envs.data import EpisodeDataset
+from drift_experiments import PRESETS, Output, Settings, run
 from drift_policy.dagger import read_metrics
-from tests.dagger.helpers import load_example
-from tests.envs.helpers import EXAMPLES
+
+REPOSITORY = Path(__file__).resolve().parents[2]
 
 
 def demo_cache(out: Path, name: str) -> Path:
-    """Where examples/dagger.py caches demonstrations (keyed on drift_envs' version)."""
+    """Where the runs cache demonstrations (keyed on drift_envs' version)."""
     return out / "demos" / f"{name}-envs{drift_envs.__version__}.zarr"
 
 
 ALGOS = ("bc", "hg-dagger", "drift-dagger", "drift-dagger-lora", "drift-dagger-lora-sched")
 FULL_RANK = 64  # the smoke U-Net (16, 32, 64): its largest layer's rank
-
-
-@pytest.fixture(scope="module")
-def dagger():
-    return load_example("dagger")
+OUTPUT_FIELDS = {f.name for f in dataclasses.fields(Output)}
 
 
 @pytest.fixture(scope="module")
@@ -46,18 +44,26 @@ def out(tmp_path_factory) -> Path:
     return tmp_path_factory.mktemp("runs")
 
 
-def smoke_args(dagger, out: Path, run_dir: Path, algo: str = "drift-dagger", **extra):
-    fields = {"videos": 0, "plots": False, "progress": False, "threads": 1, **extra}
-    return dagger.Args(algo=algo, preset="smoke", out=str(out), run_dir=str(run_dir), **fields)
+def smoke(out: Path, run_dir: Path, algo: str = "drift-dagger", **changes) -> Settings:
+    """The smoke preset's settings with ``changes`` to its config or output fields."""
+    output = {"videos": 0, "plots": False, "progress": False, "threads": 1}
+    output |= {k: v for k, v in changes.items() if k in OUTPUT_FIELDS}
+    config = {k: v for k, v in changes.items() if k not in OUTPUT_FIELDS}
+    return Settings(
+        algo=algo,
+        preset="smoke",
+        config=dataclasses.replace(PRESETS["smoke"], **config),
+        output=Output(out=str(out), run_dir=str(run_dir), **output),
+    )
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("algo", ALGOS)
-def test_smoke_preset_runs_every_algorithm(dagger, out, tmp_path, algo, capsys):
+def test_smoke_preset_runs_every_algorithm(out, tmp_path, algo, capsys):
     run_dir = tmp_path / algo
-    summary = dagger.main(smoke_args(dagger, out, run_dir, algo))
+    summary = run(smoke(out, run_dir, algo))
     records = list(read_metrics(run_dir / "metrics.jsonl"))
-    preset = dagger.PRESETS["smoke"]
+    preset = PRESETS["smoke"]
     offline = [r for r in records if r["stage"] == "offline"]
     online = [r for r in records if r["stage"] == "online"]
     assert [r["epoch"] for r in offline] == list(range(1, preset.offline_epochs + 1))
@@ -113,6 +119,16 @@ def test_smoke_preset_runs_every_algorithm(dagger, out, tmp_path, algo, capsys):
     )
     assert json.loads((run_dir / "summary.json").read_text()) == summary
     assert summary["sessions"][0]["torch_threads"] == 1
+    # Provenance: the commit of this checkout (and whether it had changes), the versions of
+    # what computed it and the processor, recorded with the part of the run that trained.
+    session = summary["sessions"][0]
+    head = subprocess.run(["git", "-C", str(REPOSITORY), "rev-parse", "HEAD"],
+                          capture_output=True, text=True)  # fmt: skip
+    if head.returncode == 0:
+        assert session["commit"] == head.stdout.strip() and isinstance(session["dirty"], bool)
+    assert session["versions"]["torch"] == torch.__version__
+    assert session["versions"]["numpy"] == np.__version__ and session["versions"]["mujoco"]
+    assert session["cpu"] and session["python"]
 
     # The figures are printed once, as one key/value table (no markdown table).
     printed = capsys.readouterr().out
@@ -122,10 +138,9 @@ def test_smoke_preset_runs_every_algorithm(dagger, out, tmp_path, algo, capsys):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("algo", ["hg-dagger", "drift-dagger"])
-def test_pixel_observations_through_the_loop(dagger, out, tmp_path, algo):
+def test_pixel_observations_through_the_loop(out, tmp_path, algo):
     run_dir = tmp_path / "pixels"
-    args = smoke_args(dagger, out, run_dir, algo, obs="pixels_agent_pos")
-    summary = dagger.main(args)
+    summary = run(smoke(out, run_dir, algo, obs="pixels_agent_pos"))
     store = EpisodeDataset.open(run_dir / "online.zarr")
     assert len(store) == 2 and store.env_kwargs["width"] == 16
     frames = store.read(0, "observations/pixels/viewpoint")
@@ -144,9 +159,9 @@ def test_pixel_observations_through_the_loop(dagger, out, tmp_path, algo):
 
 
 @pytest.mark.slow
-def test_outputs_videos_and_plots(dagger, out, tmp_path, capsys):
+def test_outputs_videos_and_plots(out, tmp_path, capsys):
     run_dir = tmp_path / "run"
-    dagger.main(smoke_args(dagger, out, run_dir, videos=1, plots=True))
+    run(smoke(out, run_dir, videos=1, plots=True))
     video = run_dir / "videos" / "eval_seed200000.mp4"
     assert video.stat().st_size > 1000
     for name in ("success_vs_labels", "batch_time", "loss", "rank"):
@@ -158,10 +173,10 @@ def test_outputs_videos_and_plots(dagger, out, tmp_path, capsys):
 
 @pytest.mark.slow
 def test_finished_runs_resume_with_other_display_options_and_fresh_starts_over(
-    dagger, out, tmp_path, capsys
+    out, tmp_path, capsys
 ):
     run_dir = tmp_path / "run"
-    first = dagger.main(smoke_args(dagger, out, run_dir, videos=1))
+    first = run(smoke(out, run_dir, videos=1))
     metrics = (run_dir / "metrics.jsonl").read_text()
     files = {path.name: path.read_bytes() for path in run_dir.iterdir() if path.is_file()}
     video = run_dir / "videos" / "eval_seed200000.mp4"
@@ -172,9 +187,7 @@ def test_finished_runs_resume_with_other_display_options_and_fresh_starts_over(
     capsys.readouterr()
 
     # Display options and --threads are not settings: the finished run is recognised.
-    again = dagger.main(
-        smoke_args(dagger, out, run_dir, progress=True, plots=True, videos=1, threads=2)
-    )
+    again = run(smoke(out, run_dir, progress=True, plots=True, videos=1, threads=2))
     printed = capsys.readouterr().out
     assert "holds a complete run (2 offline epochs, 2 online iterations): nothing to train" in (
         printed
@@ -191,10 +204,10 @@ def test_finished_runs_resume_with_other_display_options_and_fresh_starts_over(
 
     # A setting is: another experiment in the same folder is refused, naming what changed.
     with pytest.raises(SystemExit, match=r"(?s)settings.takeover_steps.*\(16, 8\).*--fresh"):
-        dagger.main(smoke_args(dagger, out, run_dir, takeover_steps=8))
+        run(smoke(out, run_dir, takeover_steps=8))
 
     # --fresh deletes the run's files (not the cached demonstrations) and starts over.
-    fresh = dagger.main(smoke_args(dagger, out, run_dir, takeover_steps=8, fresh=True))
+    fresh = run(smoke(out, run_dir, takeover_steps=8, fresh=True))
     printed = capsys.readouterr().out
     assert "--fresh: deleted checkpoint.pt, metrics.jsonl, summary.json, settings.json" in printed
     assert "new run in" in printed
@@ -203,7 +216,7 @@ def test_finished_runs_resume_with_other_display_options_and_fresh_starts_over(
     settings = json.loads((run_dir / "settings.json").read_text())
     assert settings["variant"] == "drift-dagger-takeover_steps=8"
     # Same experiment as the first again, from scratch: the same run, bit for bit.
-    dagger.main(smoke_args(dagger, out, run_dir, fresh=True))
+    run(smoke(out, run_dir, fresh=True))
     rerun = list(read_metrics(run_dir / "metrics.jsonl"))
     assert [r["loss"] for r in rerun] == [json.loads(line)["loss"] for line in metrics.splitlines()]
 
@@ -211,7 +224,7 @@ def test_finished_runs_resume_with_other_display_options_and_fresh_starts_over(
 def _command(out: Path, run_dir: Path, algo: str, *display: str) -> list[str]:
     return [
         sys.executable,
-        str(EXAMPLES / "dagger.py"),
+        str(REPOSITORY / "examples" / "dagger.py"),
         f"--algo={algo}",
         "--preset=smoke",
         f"--out={out}",
@@ -239,7 +252,7 @@ def _episodes(path: Path) -> list[dict]:
 @pytest.mark.slow
 @pytest.mark.parametrize("algo", ["drift-dagger", "drift-dagger-lora-sched"])
 def test_killed_run_resumes_to_the_same_dataset(out, tmp_path, algo):
-    env = {**os.environ, "PYTHONPATH": str(EXAMPLES.parent)}
+    env = dict(os.environ)
     whole = tmp_path / "whole"
     subprocess.run(_command(out, whole, algo), check=True, env=env, capture_output=True)
 
@@ -293,132 +306,30 @@ def test_killed_run_resumes_to_the_same_dataset(out, tmp_path, algo):
         torch.testing.assert_close(wb[name], tensor, rtol=0, atol=0, msg=name)
 
 
-# -- the command line ----------------------------------------------------------------------
+def test_successes_first_films_the_last_evaluations_successes_first(tmp_path):
+    from drift_experiments.videos import film_seeds
+    from drift_policy.dagger import MetricsLog
+
+    def settings(choice: str, videos: int = 2) -> Settings:
+        return smoke(tmp_path, tmp_path / "run", videos=videos, video_choice=choice)
+
+    assert film_seeds(settings("successes-first")) == [200_000, 200_001]  # no metrics yet
+    log = MetricsLog(tmp_path / "run" / "metrics.jsonl")
+    seeds = [200_000, 200_001]
+    log.append({"stage": "offline", "eval_seeds": seeds, "eval_successes": [True, False]})
+    log.append({"stage": "online", "eval_seeds": seeds, "eval_successes": [False, True]})
+    # Every seed is a candidate, the last evaluation's successes first.
+    assert film_seeds(settings("successes-first", videos=1)) == [200_001, 200_000]
+    assert film_seeds(settings("first", videos=1)) == [200_000]
 
 
-@pytest.mark.parametrize("script", ["dagger", "collect_demos", "plot_results"])
-def test_every_option_has_help_text_and_its_default(script):
-    module = load_example(script)
-    parser = module.cli.build_parser(module.Args, "test")
-    actions = [a for a in parser._actions if a.dest != "help"]
-    assert len(actions) == len(module.dataclasses.fields(module.Args))
-    for action in actions:
-        assert action.help and len(action.help) > 20, action.dest
-        if action.option_strings:  # options show their default; positionals have none
-            assert "(default: " in action.help, action.dest
-    if script == "dagger":
-        help_text = module.cli.build_parser(
-            module.Args, "test", {n: module._preset_values(n) for n in module.OVERRIDES}
-        ).format_help()
-        expected = (
-            "(default: the preset's: smoke 8, cpu 16, paper 256, demo 16, cpu-large 1/8, "
-            "cpu-pixels 16)"
-        )
-        assert expected in (" ".join(help_text.split()))
-    if script == "collect_demos":
-        video = next(a for a in actions if a.dest == "video")
-        assert "a count, not a path" in video.help
-
-
-def test_help_answers_without_importing_torch_or_mujoco():
-    code = (
-        f"import sys, runpy\nsys.path.insert(0, {str(EXAMPLES)!r})\n"
-        f"sys.argv = ['dagger.py', '--help']\n"
-        f"try:\n    runpy.run_path({str(EXAMPLES / 'dagger.py')!r}, run_name='__main__')\n"
-        "except SystemExit:\n    pass\n"
-        "heavy = ('torch', 'mujoco', 'gymnasium', 'drift_policy', 'drift_envs', 'matplotlib')\n"
-        "print(sorted(m for m in heavy if m in sys.modules))\n"
-    )
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert result.returncode == 0, result.stderr
-    assert "--r-min" in result.stdout and result.stdout.strip().endswith("[]")
-
-
-def test_flags_reach_the_config_and_the_run_name(dagger):
-    argv = [
-        "--preset=cpu", "--decay=exponential", "--tau=0.1", "--r-min=1/8", "--demos=7",
-        "--gate-cos=0.95", "--gate-distance=0.2", "--gate-on=motions", "--takeover-steps=24",
-        "--eval-split=validation", "--offline-epochs=3", "--online-iterations=4",
-        "--online-epochs=0.5", "--eval-episodes=6",
-    ]  # fmt: skip
-    args = dagger.parse_args(argv)
-    assert args.r_min == Fraction(1, 8) and args.demos == 7
-    experiment = dagger.resolve(args)
-    assert experiment.settings.demos == 7 and experiment.eval_split == "validation"
-    config = dagger.dagger_config(experiment, r_max=128, gate_cos=0.95)
-    assert (config.decay, config.tau, config.r_min, config.takeover_steps) == (
-        "exponential", 0.1, 16, 24,
-    )  # fmt: skip
-    assert config.gate.cos_threshold == 0.95 and config.gate.distance_threshold == 0.2
-    assert config.gate_reference == "agent_pos" and config.eval_split == "validation"
-    assert (config.offline_epochs, config.online_iterations, config.online_epochs) == (3, 4, 0.5)
-    assert config.eval_episodes == 6 and config.batch_size == 64  # the preset's
-    assert dagger.variant_name(args) == (
-        "drift-dagger-demos=7-offline_epochs=3-online_iterations=4-online_epochs=0.5-"
-        "eval_episodes=6-decay=exponential-tau=0.1-r_min=1of8-gate_cos=0.95-"
-        "gate_distance=0.2-gate_on=motions-takeover_steps=24-eval_split=validation"
-    )
-    # A flag that repeats the preset's value changes nothing; two decays never share a folder.
-    same = dagger.parse_args(["--preset=cpu", "--decay=sigmoid", "--r-min=16"])
-    assert dagger.run_folder(same) == dagger.run_folder(dagger.parse_args(["--preset=cpu"]))
-    decays = ["linear", "cosine", "sigmoid", "exponential", "none"]
-    folders = {dagger.run_folder(dagger.parse_args([f"--decay={d}"])) for d in decays}
-    assert len(folders) == 5
-    # --decay none is "no schedule", not "not set"; --gate-distance inf turns the test off.
-    off = dagger.resolve(dagger.parse_args(["--decay=none", "--gate-distance=inf"]))
-    assert off.settings.decay == "none" and off.settings.gate_distance is None
-    # The paper's gate: the cosine rule and, unless asked for, no distance test.
-    paper = dagger.resolve(dagger.parse_args(["--gate-mode=paper"]))
-    assert paper.settings.gate_distance is None
-    assert dagger.dagger_config(paper, 128, 0.999).gate.distance_threshold is None
-    with pytest.raises(SystemExit):
-        dagger.parse_args(["--r-min=3/2"])
-    with pytest.raises(SystemExit):
-        dagger.parse_args(["--preset=cpu-huge"])
-
-
-@pytest.mark.parametrize(
-    ("preset", "r_max", "r_min"),
-    [("smoke", 64, 8), ("demo", 128, 16), ("cpu", 128, 16), ("cpu-large", 512, 64),
-     ("cpu-pixels", 128, 16), ("paper", 2048, 256)],
-)  # fmt: skip
-def test_show_config_prints_the_resolved_configuration(dagger, preset, r_max, r_min, capsys):
-    shown = dagger.main(dagger.parse_args([f"--preset={preset}", "--show-config", "--seed=2"]))
-    printed = json.loads(capsys.readouterr().out)
-    assert printed == shown
-    settings = dagger.as_json(dagger.PRESETS[preset])
-    assert printed["experiment"]["settings"] == settings and printed["experiment"]["seed"] == 2
-    assert printed["r_max"] == r_max and printed["dagger_config"]["r_min"] == r_min
-    config = printed["dagger_config"]
-    assert config["offline_epochs"] == settings["offline_epochs"] and config["seed"] == 2
-    if settings["gate_mode"] == "paper":  # the rule needs the demonstrations: said, not run
-        assert config["gate"]["cos_threshold"].startswith("paper rule")
-    else:
-        assert config["gate"]["cos_threshold"] == settings["gate_cos"]
-    obs = settings["obs"]
-    assert printed["run_dir"] == f"runs/pick_place-{obs}-{preset}/drift-dagger-s2"
-
-
-def test_presets_are_checked_when_defined(dagger):
-    cpu = dagger.PRESETS["cpu"]
-    with pytest.raises(TypeError, match="decya"):
-        dagger.Preset(**{**dagger.dataclasses.asdict(cpu), "decya": "linear"})  # misspelt
-    with pytest.raises(TypeError, match="decay"):
-        dagger.dataclasses.replace(cpu, decay="step")
-    with pytest.raises(TypeError, match="down_dims"):
-        dagger.dataclasses.replace(cpu, down_dims=[32, 64])
-    with pytest.raises(ValueError, match="r_min"):
-        dagger.dataclasses.replace(cpu, r_min=Fraction(3, 2))
-    with pytest.raises(ValueError, match="tau"):
-        dagger.dataclasses.replace(cpu, decay="exponential", tau=None)
-
-
-def test_the_written_choices_match_the_libraries(dagger):
-    import typing
-
-    import drift_envs
-    from drift_policy.dagger import ALGORITHMS
-
-    dagger.check_choices()
-    assert set(typing.get_args(dagger.Algo)) == set(ALGORITHMS)
-    assert set(typing.get_args(dagger.Task)) == set(drift_envs.TASKS)
+@pytest.mark.slow
+def test_successes_first_keeps_what_it_says(out, tmp_path, capsys):
+    """Smoke episodes (48 steps) are too short to succeed: successes-first films every seed,
+    keeps the first failure to make up the count and deletes the other."""
+    run_dir = tmp_path / "run"
+    run(smoke(out, run_dir, videos=1, video_choice="successes-first"))
+    printed = capsys.readouterr().out
+    assert "eval_seed200000.mp4: failure" in printed and "eval_seed200001.mp4: failure" in printed
+    assert "kept eval_seed200000.mp4: 0 of 2 filmed episodes succeeded" in printed
+    assert [p.name for p in (run_dir / "videos").iterdir()] == ["eval_seed200000.mp4"]

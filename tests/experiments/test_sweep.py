@@ -1,4 +1,4 @@
-"""examples/reproduce.py and examples/paper_tables.py: every table's rows reach dagger.py's
+"""The paper sweeps (drift_experiments.sweep and .paper): every table's rows reach the loop's
 config, the job runner (one core per run, never more runs than cores, launches recorded),
 --report-only on a small fake results tree with the exact markdown cells, the Expert row on
 the learners' seeds, and a real two-row sweep at the smoke preset that runs, resumes and
@@ -12,42 +12,39 @@ from datetime import datetime
 from pathlib import Path
 
 import pytest
+import tyro
 
 import drift_envs
 from drift_envs.data import EpisodeDataset
+from drift_experiments import build, paper, sweep
+from drift_experiments.settings import parse_settings
 from drift_policy.dagger import MetricsLog, read_metrics, seeds
-from tests.dagger.helpers import load_example
+
+REPOSITORY = Path(__file__).resolve().parents[2]
 
 
-@pytest.fixture(scope="module")
-def reproduce():
-    return load_example("reproduce")
-
-
-@pytest.fixture(scope="module")
-def dagger():
-    return load_example("dagger")
+def parse_sweep(argv: list[str]) -> sweep.SweepSettings:
+    return tyro.cli(sweep.SweepSettings, args=argv)
 
 
 # -- the rows reach the config -------------------------------------------------------------
 
 
-def _config(dagger, flags: list[str]):
-    experiment = dagger.resolve(dagger.parse_args(flags))
-    return dagger.dagger_config(experiment, r_max=128, gate_cos=0.9)
+def _config(flags: list[str]):
+    return build.dagger_config(parse_settings(flags), r_max=128, cos_threshold=0.9)
 
 
-def test_every_row_reaches_the_config_and_only_shared_runs_share_a_folder(reproduce, dagger):
-    tables = reproduce.paper_tables.TABLES
+def test_every_row_reaches_the_config_and_only_shared_runs_share_a_folder():
+    tables = paper.TABLES
     planned = {
-        name: reproduce.plan(reproduce.Args(table=name, preset="cpu", seeds=1), table)
+        name: sweep.plan(sweep.SweepSettings(table=name, preset="cpu", seeds=1), table)
         for name, table in tables.items()
     }
     folders: dict[Path, set[tuple]] = {}
     for by_task in planned.values():
         for task, rows in by_task.items():
             for (run,) in rows:
-                config = _config(dagger, run.flags)
+                config = _config(run.flags)
                 intent = (config.algo, config.decay, config.tau, config.r_min, task)
                 folders.setdefault(run.folder, set()).add(intent)
                 assert run.folder.parent.name == f"{task}-state-cpu", run.folder
@@ -57,7 +54,7 @@ def test_every_row_reaches_the_config_and_only_shared_runs_share_a_folder(reprod
 
     def intent(table: str, key: str, task: str = "pick_place") -> tuple:
         run = next(r for (r,) in planned[table][task] if r.row.key == key)
-        config = _config(dagger, run.flags)
+        config = _config(run.flags)
         return config.algo, config.decay, config.tau, config.r_min, run.folder.name
 
     # The decay rows: the six decays at the preset's r_min (16 of r_max 128), and HG.
@@ -80,10 +77,10 @@ def test_every_row_reaches_the_config_and_only_shared_runs_share_a_folder(reprod
     assert rmin_labels[0] == "r_max/32 = 4 (paper 64)"
 
 
-def test_cpu_large_scales_the_fractions(reproduce):
-    table = reproduce.paper_tables.TABLES["rmin"]
-    (rows,) = reproduce.plan(
-        reproduce.Args(table="rmin", preset="cpu-large", seeds=2), table
+def test_cpu_large_scales_the_fractions():
+    table = paper.TABLES["rmin"]
+    (rows,) = sweep.plan(
+        sweep.SweepSettings(table="rmin", preset="cpu-large", seeds=2), table
     ).values()
     names = [[run.folder.name for run in row] for row in rows]
     # r_max 512: 16, 32, 64 (the preset's own r_max/8), 128.
@@ -94,36 +91,36 @@ def test_cpu_large_scales_the_fractions(reproduce):
     assert names[0][1] == "drift-dagger-r_min=1of32-s1"
 
 
-def test_the_setup_line_describes_each_presets_observations_and_task_sizes(reproduce):
+def test_the_setup_line_describes_each_presets_observations_and_task_sizes():
     """The line above each table says what the learner saw and the sizes of the task's own
     preset (the paper's microwave runs 75 demonstrations and 35 bootstrapping epochs)."""
-    assert reproduce.our_setup("cpu", "pick_place").endswith(", state observations")
-    pixels = reproduce.our_setup("cpu-pixels", "pick_place")
+    assert sweep.our_setup("cpu", "pick_place").endswith(", state observations")
+    pixels = sweep.our_setup("cpu-pixels", "pick_place")
     assert pixels.endswith(
         "the arm camera's 96 x 96 image (84 x 84 crops) and agent_pos through a GroupNorm CNN "
         "of widths (16, 32)"
     )
     assert "state observations" not in pixels
-    microwave = reproduce.our_setup("paper", "microwave")
+    microwave = sweep.our_setup("paper", "microwave")
     assert microwave.startswith("75 demonstrations, 35 bootstrapping epochs, 100 online")
     assert microwave.endswith("through a ResNet-18 with GroupNorm")
-    assert reproduce.our_setup("paper", "pick_place").startswith("100 demonstrations, 100 ")
+    assert sweep.our_setup("paper", "pick_place").startswith("100 demonstrations, 100 ")
 
 
-def test_bad_arguments_are_refused(reproduce):
+def test_bad_arguments_are_refused():
     with pytest.raises(SystemExit):
-        reproduce.parse_args(["tables-of-contents"])
+        parse_sweep(["tables-of-contents"])
     with pytest.raises(SystemExit):
-        reproduce.parse_args(["decay", "--preset", "gpu"])
+        parse_sweep(["decay", "--preset", "gpu"])
     with pytest.raises(KeyError, match="no row 'sigmoid'"):
-        args = reproduce.parse_args(["decay", "--rows", "hg,sigmoid"])
-        reproduce.selected_rows(args, reproduce.paper_tables.TABLES["decay"])
+        args = parse_sweep(["decay", "--rows", "hg,sigmoid"])
+        sweep.selected_rows(args, paper.TABLES["decay"])
 
 
 # -- the job runner ------------------------------------------------------------------------
 
 
-def _probe_job(reproduce, folder: Path, code: str, name: str = "probe"):
+def _probe_job(folder: Path, code: str, name: str = "probe"):
     """A child that prints its CPU affinity, sleeps, and writes ``result.json``."""
     result = folder / "result.json"
     script = (
@@ -132,16 +129,16 @@ def _probe_job(reproduce, folder: Path, code: str, name: str = "probe"):
         f"{code}\n"
         f"open({str(result)!r}, 'w').write(json.dumps({{'ok': True}}))\n"
     )
-    return reproduce.Job(name, ["-c", script], folder, result, result.is_file)
+    return sweep.Job(name, ["-c", script], folder, result, result.is_file)
 
 
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two usable cores")
-def test_jobs_run_side_by_side_each_on_its_own_core_and_record_how_they_ran(reproduce, tmp_path):
-    jobs = [_probe_job(reproduce, tmp_path / f"j{i}", "time.sleep(1.5)") for i in range(3)]
-    jobs.append(_probe_job(reproduce, tmp_path / "bad", "sys.exit(3)", name="bad"))
-    failed = reproduce.run_jobs(jobs, 2, say=lambda _: None)
+def test_jobs_run_side_by_side_each_on_its_own_core_and_record_how_they_ran(tmp_path):
+    jobs = [_probe_job(tmp_path / f"j{i}", "time.sleep(1.5)") for i in range(3)]
+    jobs.append(_probe_job(tmp_path / "bad", "sys.exit(3)", name="bad"))
+    failed = sweep.run_jobs(jobs, 2, say=lambda _: None)
     assert [job.name for job in failed] == ["bad"]
-    cores = reproduce.usable_cores()[:2]
+    cores = sweep.usable_cores()[:2]
     launches = []
     for job in jobs:
         (launch,) = [json.loads(line) for line in (job.folder / "launches.jsonl").open()]
@@ -158,17 +155,25 @@ def test_jobs_run_side_by_side_each_on_its_own_core_and_record_how_they_ran(repr
     start = datetime.fromisoformat(launches[1]["started"])
     assert start < datetime.fromisoformat(launches[0]["ended"])
     # A rerun starts only what is not done.
-    assert [j.name for j in reproduce.run_jobs(jobs, 2, say=lambda _: None)] == ["bad"]
+    assert [j.name for j in sweep.run_jobs(jobs, 2, say=lambda _: None)] == ["bad"]
     assert len((jobs[0].folder / "launches.jsonl").read_text().splitlines()) == 1
     assert len((jobs[3].folder / "launches.jsonl").read_text().splitlines()) == 2
 
 
-def test_never_more_runs_than_cores(reproduce, tmp_path):
-    job = _probe_job(reproduce, tmp_path / "j", "pass")
-    cores = len(reproduce.usable_cores())
+def test_launch_records_name_repository_paths_relatively():
+    from drift_experiments.provenance import relative_to_repository
+
+    assert relative_to_repository(REPOSITORY / "examples" / "dagger.py") == "examples/dagger.py"
+    assert relative_to_repository("/elsewhere/runs") == "/elsewhere/runs"  # not ours to shorten
+    assert relative_to_repository("-m") == "-m" and relative_to_repository("runs") == "runs"
+
+
+def test_never_more_runs_than_cores(tmp_path):
+    job = _probe_job(tmp_path / "j", "pass")
+    cores = len(sweep.usable_cores())
     for count in (0, cores + 1):
         with pytest.raises(SystemExit, match="--jobs must be between 1 and"):
-            reproduce.run_jobs([job], count, say=lambda _: None)
+            sweep.run_jobs([job], count, say=lambda _: None)
     assert not job.folder.exists()  # refused before anything started
 
 
@@ -178,7 +183,7 @@ def test_never_more_runs_than_cores(reproduce, tmp_path):
 def _fake_run(
     folder: Path, experiment: dict, sr: float, successes: list, durations: list, **figures
 ) -> None:
-    """A finished run folder as dagger.py leaves it, as far as the tables read it: settings,
+    """A finished run folder as a DAgger run leaves it, as far as the tables read it: settings,
     two metrics lines (the last with the final evaluation) and a summary."""
     folder.mkdir(parents=True)
     variant = folder.name.rsplit("-s", 1)[0]
@@ -199,10 +204,10 @@ def _fake_run(
     (folder / "summary.json").write_text(json.dumps(summary))
 
 
-def _planned(reproduce, argv: list[str]) -> dict:
+def _planned(argv: list[str]) -> dict:
     """``{(row key, seed): PlannedRun}`` of a command line, on pick and place."""
-    args = reproduce.parse_args(argv)
-    planned = reproduce.plan(args, reproduce.paper_tables.TABLES[args.table])
+    args = parse_sweep(argv)
+    planned = sweep.plan(args, paper.TABLES[args.table])
     return {(r.row.key, r.seed): r for row in planned["pick_place"] for r in row}
 
 
@@ -214,10 +219,10 @@ def _cells(markdown: str, label: str, table: int = 0) -> list[str]:
     return [cell.strip() for cell in line.strip("|").split("|")]
 
 
-def test_report_only_renders_the_decay_table_from_a_fake_tree(reproduce, tmp_path, capsys):
+def test_report_only_renders_the_decay_table_from_a_fake_tree(tmp_path, capsys):
     argv = ["decay", "--preset=smoke", "--seeds=2", "--rows=hg,linear,cosine", "--report-only"]
     argv.append(f"--out={tmp_path}")
-    runs = _planned(reproduce, argv)
+    runs = _planned(argv)
     group = tmp_path / "pick_place-state-smoke"
     assert runs["linear", 1].folder == group / "drift-dagger-decay=linear-s1"
     T, F = True, False
@@ -242,7 +247,7 @@ def test_report_only_renders_the_decay_table_from_a_fake_tree(reproduce, tmp_pat
     tau = group / "drift-dagger-decay=linear-tau=0.1-s0"
     _fake_run(tau, runs["linear", 0].experiment, 1.0, [T, T], [10, 10], off=9.0, on=9.0, all=9.0)
 
-    markdown = reproduce.main(reproduce.parse_args(argv))
+    markdown = sweep.reproduce(parse_sweep(argv))
     assert (tmp_path / "tables" / "decay-smoke.md").read_text() == markdown
     assert _cells(markdown, "Function") == [
         "Function", "seeds", "SR", "SR (paper)",
@@ -289,10 +294,10 @@ def test_report_only_renders_the_decay_table_from_a_fake_tree(reproduce, tmp_pat
     assert markdown in capsys.readouterr().out
 
 
-def test_report_only_renders_the_benchmark_with_msd_both_ways_and_the_expert(reproduce, tmp_path):
+def test_report_only_renders_the_benchmark_with_msd_both_ways_and_the_expert(tmp_path):
     argv = ["benchmark", "--preset=smoke", "--seeds=2", "--task=pick_place"]
     argv += ["--rows=expert,hg,d-rr,bc", "--report-only", f"--out={tmp_path}"]
-    runs = _planned(reproduce, argv)
+    runs = _planned(argv)
     T, F = True, False
     for (key, seed), sr, successes, durations, nel, ct in [
         (("hg", 0), 2 / 3, [T, T, F], [100, 200, 500], 4000, 300.0),
@@ -307,7 +312,7 @@ def test_report_only_renders_the_benchmark_with_msd_both_ways_and_the_expert(rep
     expert.write_text(json.dumps({"final_success_rate": 0.5, "eval_successes": [T, F],
                                   "eval_durations": [40, 48], "eval_seeds": [200_000, 200_001],
                                   "settings": {"split": "test"}}))  # fmt: skip
-    markdown = reproduce.main(reproduce.parse_args(argv))
+    markdown = sweep.reproduce(parse_sweep(argv))
     assert (tmp_path / "tables" / "benchmark-smoke-pick_place.md").is_file()
     assert "### MVS pick and place" in markdown and "### MVS microwave" not in markdown
     # MSD over the pooled final-evaluation episodes of both seeds: successes 100, 200, 300,
@@ -336,11 +341,11 @@ def test_the_expert_row_counts_durations_as_the_learners_evaluation(tmp_path, ca
     import gymnasium as gym
 
     import drift_envs
+    from drift_experiments.expert import ExpertSettings, evaluate_expert
     from drift_policy.dagger import RolloutConfig, run_rollout
 
-    expert_eval = load_example("expert_eval")
     out = tmp_path / "expert.json"
-    result = expert_eval.main(expert_eval.Args(episodes=2, out=str(out)))
+    result = evaluate_expert(ExpertSettings(episodes=2, out=str(out)))
     assert result["eval_seeds"] == [200_000, 200_001]  # the test split, as the learners'
     # The library's own expert rollouts on the same seeds: same outcomes, same step counts.
     env = gym.make(drift_envs.TASKS["pick_place"], obs_type="state")
@@ -353,9 +358,9 @@ def test_the_expert_row_counts_durations_as_the_learners_evaluation(tmp_path, ca
     assert result["final_duration_success_mean"] == sum(result["eval_durations"]) / 2
     # Cached: the same settings are read back, other settings run again.
     capsys.readouterr()
-    assert expert_eval.main(expert_eval.Args(episodes=2, out=str(out))) == result
+    assert evaluate_expert(ExpertSettings(episodes=2, out=str(out))) == result
     assert "cached" in capsys.readouterr().out
-    capped = expert_eval.main(expert_eval.Args(episodes=2, max_episode_steps=20, out=str(out)))
+    capped = evaluate_expert(ExpertSettings(episodes=2, max_episode_steps=20, out=str(out)))
     assert capped["eval_successes"] == [False, False] and capped["eval_durations"] == [20, 20]
     assert capped["final_duration_success_mean"] is None
     assert capped["final_duration_all_mean"] == 20.0
@@ -366,7 +371,7 @@ def test_the_expert_row_counts_durations_as_the_learners_evaluation(tmp_path, ca
 
 @pytest.mark.slow
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two usable cores")
-def test_a_two_row_smoke_sweep_runs_resumes_and_renders(reproduce, tmp_path, capsys):
+def test_a_two_row_smoke_sweep_runs_resumes_and_renders(tmp_path, capsys):
     argv = [
         "decay",
         "--preset=smoke",
@@ -375,7 +380,7 @@ def test_a_two_row_smoke_sweep_runs_resumes_and_renders(reproduce, tmp_path, cap
         "--rows=hg,linear",
         f"--out={tmp_path}",
     ]
-    markdown = reproduce.main(reproduce.parse_args(argv))
+    markdown = sweep.reproduce(parse_sweep(argv))
     group = tmp_path / "pick_place-state-smoke"
     runs = {"HG": group / "hg-dagger-s0", "Linear": group / "drift-dagger-decay=linear-s0"}
     cores = set()
@@ -385,6 +390,12 @@ def test_a_two_row_smoke_sweep_runs_resumes_and_renders(reproduce, tmp_path, cap
         assert launch["returncode"] == 0 and launch["jobs"] == 2
         assert summary["sessions"][0]["cpus"] == [launch["core"]]  # pinned, as the run saw it
         assert summary["sessions"][0]["torch_threads"] == 1
+        # Provenance: the run's own record and the launch's name the code and the machine;
+        # the command names no absolute path of this machine.
+        for record in (summary["sessions"][0], launch["provenance"]):
+            assert record["versions"]["torch"] and record["cpu"] and "commit" in record
+        assert launch["command"][1:3] == ["-m", "drift_experiments"]
+        assert not any(str(REPOSITORY) in part for part in launch["command"])
         cores.add(launch["core"])
         cells = _cells(markdown, label)
         assert cells[1] == "1/1" and cells[2] == f"{summary['final_success_rate']:.2f}"
@@ -412,12 +423,12 @@ def test_a_two_row_smoke_sweep_runs_resumes_and_renders(reproduce, tmp_path, cap
 
     # The same command again: nothing runs, the same table.
     capsys.readouterr()
-    assert reproduce.main(reproduce.parse_args(argv)) == markdown
+    assert sweep.reproduce(parse_sweep(argv)) == markdown
     assert "2 of 2 jobs already finished; running 0" in capsys.readouterr().out
     # An unfinished run (its summary gone) is resumed, not restarted, and records both launches.
     metrics = (runs["HG"] / "metrics.jsonl").read_text()
     (runs["HG"] / "summary.json").unlink()
-    again = reproduce.main(reproduce.parse_args(argv))
+    again = sweep.reproduce(parse_sweep(argv))
     assert "1 of 2 jobs already finished; running 1" in capsys.readouterr().out
     assert "resuming" in (runs["HG"] / "reproduce.log").read_text()
     assert (runs["HG"] / "metrics.jsonl").read_text() == metrics  # nothing trained again
