@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -280,3 +281,57 @@ def write_plots(groups: dict[str, list[Run]], out: str | Path) -> list[Path]:
         fig.savefig(out / name, dpi=120)
         plt.close(fig)
     return [out / name for name in figures]
+
+
+@dataclasses.dataclass(frozen=True)
+class PairedOutcomes:
+    """Two variants' final-evaluation outcomes paired by (training seed, evaluation seed)."""
+
+    pairs: int
+    a_successes: int
+    b_successes: int
+    only_a: int  # pairs where a succeeded and b failed
+    only_b: int
+
+    def __add__(self, other: PairedOutcomes) -> PairedOutcomes:
+        return PairedOutcomes(*(x + y for x, y in zip(
+            dataclasses.astuple(self), dataclasses.astuple(other), strict=True)))  # fmt: skip
+
+    @property
+    def p_value(self) -> float:
+        """Exact two-sided McNemar test: under "neither is better", each discordant pair is a
+        fair coin; the probability of a split at least this uneven."""
+        m, k = self.only_a + self.only_b, min(self.only_a, self.only_b)
+        if m == 0:
+            return 1.0
+        return min(1.0, 2 * sum(math.comb(m, i) for i in range(k + 1)) / 2**m)
+
+
+def _final_outcomes(run_dir: Path) -> dict[int, bool]:
+    from drift_policy.dagger import read_metrics
+
+    evaluations = [r for r in read_metrics(run_dir / "metrics.jsonl") if "eval_successes" in r]
+    if not evaluations:
+        raise ValueError(f"{run_dir} has no evaluation in its metrics.jsonl")
+    last = evaluations[-1]
+    return dict(zip(last["eval_seeds"], last["eval_successes"], strict=True))
+
+
+def paired_outcomes(group: str | Path, a: str, b: str) -> PairedOutcomes:
+    """Variants ``a`` and ``b`` of a run group (folders ``A-sSEED``, ``B-sSEED``), paired by
+    training seed and evaluation seed; seeds only one variant has are left out, and a pair
+    of runs evaluated on different seeds is an error."""
+    group = Path(group)
+    total = PairedOutcomes(0, 0, 0, 0, 0)
+    for run_a in sorted(group.glob(f"{a}-s*")):
+        run_b = group / f"{b}-s{run_a.name.rsplit('-s', 1)[1]}"
+        if not ((run_a / "metrics.jsonl").exists() and (run_b / "metrics.jsonl").exists()):
+            continue
+        x, y = _final_outcomes(run_a), _final_outcomes(run_b)
+        if x.keys() != y.keys():
+            raise ValueError(f"{run_a} and {run_b} were evaluated on different seeds")
+        total += PairedOutcomes(
+            len(x), sum(x.values()), sum(y.values()),
+            sum(x[s] and not y[s] for s in x), sum(y[s] and not x[s] for s in x),
+        )  # fmt: skip
+    return total

@@ -153,12 +153,14 @@ def _cli_classes():
     try:
         import collect_demos
         import demo
+        import paired_test
         import plot_results
     finally:
         sys.path.remove(str(REPOSITORY / "examples"))
     return [
         Settings, sweep.SweepSettings, expert.ExpertSettings, camera_usage.CameraUsageSettings,
         dlr_study.DlrStudySettings, collect_demos.Args, plot_results.Args, demo.Args,
+        paired_test.Args,
     ]  # fmt: skip
 
 
