@@ -41,7 +41,21 @@ START_SETTLE_STEPS = 400  # IK steps to settle the start pose, once per env
 
 
 class MVSEnv(gym.Env[dict, np.ndarray]):
-    """Manipulation with viewpoint selection, for any :class:`Task` (see the task envs)."""
+    """Manipulation with viewpoint selection, for any :class:`Task` (see the task envs).
+
+    ## Version History
+
+    The registered environments keep their own histories (``PickPlaceEnv``,
+    ``MicrowaveEnv``). What changed here, for every task:
+
+    * drift-mvs 0.1.0: initial release.
+    * drift-mvs 0.2.0: the action spaces are objects (``env.actions``,
+      :mod:`drift_envs.action_spaces`) and ``action_layout`` is read-only;
+      ``command_targets(physical)`` became ``env.actions.ik_targets(physical)``. New:
+      ``render_camera``, ``keywords``, ``check_keywords``. Unknown keywords raise
+      :class:`drift_envs.errors.UnknownKeywordError`; ``ik_backend`` and ``render_quality`` are
+      checked before the scene is built.
+    """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 50}
 

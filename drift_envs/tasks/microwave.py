@@ -176,9 +176,15 @@ class MicrowaveEnv(MVSEnv):
     ``render_mode``, ``render_width``, ``render_height``, ``render_quality``, ``reward_type``,
     ``ik_backend``, ``look_at_offset``.
 
-    ## Version history
+    ## Version History
 
-    - v0: first version.
+    * v0: initial release (drift-mvs 0.1.0).
+    * v0 in drift-mvs 0.2.0 (the id was kept): the TCP starts at (0.45, -0.20, 1.80), was
+      (0.35, -0.25, 1.82), so that the handle is in the first image; the expert's episodes are
+      shorter (98 steps on average, were 117), so demonstrations collected with 0.1.0 differ
+      from new ones. The ``overview`` camera moved with pick and place's (raised by the
+      counter's 1.6 m). Unknown keywords raise :class:`drift_envs.errors.UnknownKeywordError`
+      (a ``TypeError``, as before).
     """
 
     def __init__(self, **kwargs: Any):

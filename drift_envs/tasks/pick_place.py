@@ -222,9 +222,15 @@ class PickPlaceEnv(MVSEnv):
     | ik_backend       | "mink"               | "mink" or "placo" (needs the extra ``placo``)   |
     | look_at_offset   | (0, 0, 0)            | look-at point in the TCP frame (m)              |
 
-    ## Version history
+    ## Version History
 
-    - v0: first version.
+    * v0: initial release (drift-mvs 0.1.0).
+    * v0 in drift-mvs 0.2.0 (the id was kept): the TCP starts at (0.45, -0.025, 0.25), was
+      (0.30, 0, 0.30), so that the cube is in the first image; the expert's episodes are
+      shorter (126 steps on average, were 143), so demonstrations collected with 0.1.0 differ
+      from new ones. The ``overview`` camera is closer (at (0.40, -1.05, 0.95), fovy 45; was
+      (0.45, -1.35, 1.0), fovy 50). Unknown keywords raise
+      :class:`drift_envs.errors.UnknownKeywordError` (a ``TypeError``, as before).
     """
 
     def __init__(self, **kwargs: Any):
