@@ -1,12 +1,50 @@
-"""Helpers for the DAgger tests: a scripted expert whose next action the learner can read
-before the gate compares the two."""
+"""Helpers for the DAgger tests: a small policy whose loss has no randomness and a window
+sampler of random episodes (for trainer tests), and a scripted expert whose next action the
+learner can read before the gate compares the two."""
 
 from __future__ import annotations
 
 import gymnasium as gym
 import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
 
 import drift_envs
+from drift_policy.dagger.windows import WindowSampler
+from drift_policy.diffusion.unet import ConditionalUnet1D
+
+
+class DeterministicPolicy(nn.Module):
+    """A policy for the trainer whose loss has no randomness: the U-Net maps the target
+    actions at a fixed timestep, conditioned on the observations, to half of themselves."""
+
+    obs_horizon, pred_horizon, action_horizon = 2, 8, 4
+
+    def __init__(self, dtype: torch.dtype = torch.float64) -> None:
+        super().__init__()
+        torch.manual_seed(0)
+        self.dtype = dtype
+        self.noise_net = ConditionalUnet1D(3, 2 * 4, (16, 32), 16, n_groups=8).to(dtype)
+
+    def compute_loss(self, batch: dict, generator: torch.Generator | None = None) -> torch.Tensor:
+        action = batch["action"].to(self.dtype)
+        cond = batch["obs"]["state"].to(self.dtype).flatten(1)
+        steps = torch.full((action.shape[0],), 10)
+        return F.mse_loss(self.noise_net(action, steps, cond), 0.5 * action)
+
+
+def window_sampler() -> WindowSampler:
+    """Three random episodes (lengths 20, 15, 25) in the windows of DeterministicPolicy."""
+    sampler = WindowSampler(2, 8, 4)
+    rng = np.random.default_rng(3)
+    for length in (20, 15, 25):
+        sampler.add_episode(
+            {"state": rng.normal(size=(length, 4))},
+            rng.normal(size=(length, 3)).astype(np.float32),
+            np.ones(length, dtype=bool),
+        )
+    return sampler
 
 
 class PeekingExpert:

@@ -28,50 +28,17 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-import torch.nn.functional as F
-from torch import nn
 
 import drift_envs
 from drift_policy.dagger import DaggerConfig, World, evaluate_waves, read_metrics
 from drift_policy.dagger.training import Trainer
-from drift_policy.dagger.windows import WindowSampler
-from drift_policy.diffusion.unet import ConditionalUnet1D
 from drift_policy.ema import plain_copy
+from tests.dagger.helpers import DeterministicPolicy, window_sampler
 from tests.envs.helpers import EXAMPLES
 from tests.multiprocess import run_processes
 
 FACTOR = 10
 BATCH = 8
-
-
-class DeterministicPolicy(nn.Module):
-    """A policy for the trainer whose loss has no randomness: the U-Net maps the target
-    actions at a fixed timestep, conditioned on the observations, to half of themselves."""
-
-    obs_horizon, pred_horizon, action_horizon = 2, 8, 4
-
-    def __init__(self) -> None:
-        super().__init__()
-        torch.manual_seed(0)
-        self.noise_net = ConditionalUnet1D(3, 2 * 4, (16, 32), 16, n_groups=8).double()
-
-    def compute_loss(self, batch: dict, generator: torch.Generator | None = None) -> torch.Tensor:
-        action = batch["action"].double()
-        cond = batch["obs"]["state"].double().flatten(1)
-        steps = torch.full((action.shape[0],), 10)
-        return F.mse_loss(self.noise_net(action, steps, cond), 0.5 * action)
-
-
-def _sampler() -> WindowSampler:
-    sampler = WindowSampler(2, 8, 4)
-    rng = np.random.default_rng(3)
-    for length in (20, 15, 25):
-        sampler.add_episode(
-            {"state": rng.normal(size=(length, 4))},
-            rng.normal(size=(length, 3)).astype(np.float32),
-            np.ones(length, dtype=bool),
-        )
-    return sampler
 
 
 def _train(world: World, algo: str) -> dict:
@@ -84,7 +51,7 @@ def _train(world: World, algo: str) -> dict:
     policy = DeterministicPolicy()
     trainer = Trainer(config, policy, "noise_net", torch.device("cpu"), world)
     trainer.start(trainer.plan.start())
-    sampler, units, local, ranks = _sampler(), [], [], []
+    sampler, units, local, ranks = window_sampler(), [], [], []
     for epoch in (1, 2, "online"):
         unit = trainer.train(sampler, 1.0)
         if epoch != "online":

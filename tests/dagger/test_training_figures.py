@@ -7,50 +7,16 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 import pytest
 import torch
-import torch.nn.functional as F
-from torch import nn
 
 from drift_policy.dagger import DaggerConfig, World
 from drift_policy.dagger.adapters import Structure
 from drift_policy.dagger.metrics import UnitFigures
 from drift_policy.dagger.training import Change, Trainer
-from drift_policy.dagger.windows import WindowSampler
-from drift_policy.diffusion.unet import ConditionalUnet1D
+from tests.dagger.helpers import DeterministicPolicy, window_sampler
 
 RECORD_FIELDS = ["batches", "batch_time_sum_s", "mbt_s", "loss", "train_time_s"]
-
-
-class SmallPolicy(nn.Module):
-    """A policy for the trainer: the U-Net maps the target actions, conditioned on the
-    observations, to half of themselves (a real loss with real gradients)."""
-
-    obs_horizon, pred_horizon, action_horizon = 2, 8, 4
-
-    def __init__(self) -> None:
-        super().__init__()
-        torch.manual_seed(0)
-        self.noise_net = ConditionalUnet1D(3, 2 * 4, (16, 32), 16, n_groups=8)
-
-    def compute_loss(self, batch: dict, generator: torch.Generator | None = None) -> torch.Tensor:
-        action = batch["action"].float()
-        cond = batch["obs"]["state"].float().flatten(1)
-        steps = torch.full((action.shape[0],), 10)
-        return F.mse_loss(self.noise_net(action, steps, cond), 0.5 * action)
-
-
-def _sampler() -> WindowSampler:
-    sampler = WindowSampler(2, 8, 4)
-    rng = np.random.default_rng(3)
-    for length in (20, 15, 25):
-        sampler.add_episode(
-            {"state": rng.normal(size=(length, 4))},
-            rng.normal(size=(length, 3)).astype(np.float32),
-            np.ones(length, dtype=bool),
-        )
-    return sampler
 
 
 def _trainer(algo: str) -> Trainer:
@@ -58,13 +24,13 @@ def _trainer(algo: str) -> Trainer:
         algo=algo, offline_epochs=2, online_iterations=1, batch_size=8, lr=1e-3, r_min=4,
         decay="linear", eval_episodes=1, seed=0, fused_adam=False,
     )  # fmt: skip
-    trainer = Trainer(config, SmallPolicy(), "noise_net", torch.device("cpu"))
+    trainer = Trainer(config, DeterministicPolicy(torch.float32), "noise_net", torch.device("cpu"))
     trainer.start(trainer.plan.start())
     return trainer
 
 
 def test_a_training_pass_returns_its_figures():
-    sampler, trainer = _sampler(), _trainer("drift-dagger")
+    sampler, trainer = window_sampler(), _trainer("drift-dagger")
     first = trainer.train(sampler, 1.0)
     assert isinstance(first, UnitFigures)
     assert first.batches == math.ceil(len(sampler) / 8)
