@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import typing
 from collections.abc import Sequence
 from fractions import Fraction
 from pathlib import Path
@@ -172,7 +173,7 @@ def parse_settings(
     first.add_argument("--task", default="pick_place")
     known, _ = first.parse_known_args(argv)
     start = {"preset": known.preset, "task": known.task}
-    if known.preset not in PRESETS or known.task not in ("pick_place", "microwave"):
+    if known.preset not in PRESETS or known.task not in typing.get_args(Task):
         start = {}  # tyro names the bad choice
     else:
         start["config"] = preset_for(known.preset, known.task)

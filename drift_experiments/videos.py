@@ -66,6 +66,7 @@ def write_videos(runner: DaggerRunner, settings: Settings) -> list[Path]:
     config = RolloutConfig(obs_names=runner.obs_names, obs_horizon=runner.policy.obs_horizon)
     wanted, folder = settings.output.videos, runner.run_dir / "videos"
     print(f"writing {wanted} evaluation videos (the learner alone) to {folder}")
+    filmed: list[Path] = []  # in the order filmed
     successes: list[Path] = []
     failures: list[Path] = []
     try:
@@ -77,6 +78,7 @@ def write_videos(runner: DaggerRunner, settings: Settings) -> list[Path]:
                     env, seed, "learner", config, actor=runner.actor(generator),
                     on_step=EveryOther(video).capture,
                 )  # fmt: skip
+            filmed.append(path)
             (successes if episode.success else failures).append(path)
             print(f"  {path.name}: {'success' if episode.success else 'failure'}, "
                   f"{len(episode)} steps")  # fmt: skip
@@ -85,11 +87,10 @@ def write_videos(runner: DaggerRunner, settings: Settings) -> list[Path]:
     finally:
         env.close()
     if settings.output.video_choice == "first":
-        return sorted(successes + failures)
+        return filmed
     kept = successes + failures[: wanted - len(successes)]
     for path in failures[wanted - len(successes) :]:
         path.unlink()
-    filmed = len(successes) + len(failures)
-    print(f"  kept {', '.join(p.name for p in kept)}: {len(successes)} of {filmed} filmed "
+    print(f"  kept {', '.join(p.name for p in kept)}: {len(successes)} of {len(filmed)} filmed "
           "episodes succeeded")  # fmt: skip
     return kept
