@@ -319,7 +319,7 @@ class DaggerRunner:
             self.metrics.append(record)
         self._checkpoint(state)
 
-    def _evaluate(self) -> dict[str, Any]:
+    def evaluate(self) -> dict[str, Any]:
         """The learner alone on the evaluation seeds, a wave (one reset of the vector env)
         at a time, each wave's sampling noise seeded by its first seed, so that the outcomes
         do not depend on which process ran which wave: process k runs waves k, k + N, ...,
@@ -381,7 +381,7 @@ class DaggerRunner:
             }
             bar.set_postfix(loss=f"{unit.loss:.4f}", rank=self.rank(), refresh=False)
             if last and cfg.eval_after_offline:
-                record.update(self._evaluate())
+                record.update(self.evaluate())
             state.epochs_done = epoch
             self._commit(state, record)
             bar.update(1)
@@ -422,7 +422,7 @@ class DaggerRunner:
             if iteration == cfg.online_iterations or (
                 cfg.eval_every and iteration % cfg.eval_every == 0
             ):
-                record.update(self._evaluate())
+                record.update(self.evaluate())
             state.iterations_done = iteration
             self._commit(state, record)
             bar.set_postfix(

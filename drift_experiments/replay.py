@@ -1,0 +1,228 @@
+"""Online adaptation on recorded data: two learners trained on the same online episodes.
+
+In a DAgger run the learner collects its own data, so two algorithms' online losses compare
+different datasets. A replay removes that: the learner bootstraps as its run would (its own
+settings, ``online_iterations`` set to 0), then trains after each of a *source* run's online
+episodes, in the source's order, exactly as the loop trains after a rollout
+(``online_epochs`` passes over demonstrations plus the episodes so far). Whatever differs
+between two replays of one source is the learner's training, not its data.
+
+Per iteration it records the training loss and the **prequential loss**: the loss of the
+acting policy (the EMA's average) on the expert-labelled windows of the next episode before
+training on it, with the diffusion noise fixed by the iteration (so every learner is scored
+on the same noise) and averaged over ``noise_draws`` draws. That is how well the learner
+predicts the expert on states a learner reached but it has not trained on: the quantity
+online adaptation is for. Optionally the final policy is evaluated alone on the evaluation
+seeds.
+
+    python -m drift_experiments.replay --source RUN --replay-out DIR [dagger.py flags]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drift_experiments.settings import Settings, as_json, parse_settings
+
+__all__ = ["main", "prequential_loss", "replay"]
+
+
+def prequential_loss(
+    policy: Any, sampler: Any, seed: int, noise_draws: int, device: Any
+) -> float | None:
+    """The mean diffusion loss of ``policy`` (in eval mode, no gradient) on every window of
+    ``sampler``, with ``noise_draws`` noise draws from a generator seeded by ``seed``; None
+    if the sampler holds no window."""
+    import torch
+
+    from drift_policy.dagger.actor import to_torch
+
+    if len(sampler) == 0:
+        return None
+    windows = sampler.gather(np.arange(len(sampler)))
+    batch = {
+        "obs": to_torch(windows["obs"], device),
+        "action": torch.as_tensor(windows["action"]).to(device),
+    }
+    generator = torch.Generator(device=device).manual_seed(seed)
+    was_training = policy.training
+    policy.eval()
+    try:
+        with torch.no_grad():
+            losses = [
+                float(policy.compute_loss(batch, generator=generator)) for _ in range(noise_draws)
+            ]
+    finally:
+        policy.train(was_training)
+    return float(np.mean(losses))
+
+
+def replay(
+    settings: Settings,
+    source: Path,
+    out: Path,
+    noise_draws: int = 4,
+    evaluate: bool = False,
+    iterations: int | None = None,
+    bootstrap_from: Path | None = None,
+    before_online: Any = None,
+    eval_episodes: int | None = None,
+) -> dict[str, Any]:
+    """Bootstrap the learner of ``settings`` into ``out/bootstrap``, then train it on the
+    online episodes of the run folder ``source``; writes ``out/replay.jsonl`` (one line per
+    iteration) and ``out/summary.json``, and returns the summary."""
+    import dataclasses
+
+    import torch
+
+    from drift_envs.data import EpisodeDataset
+    from drift_experiments import build
+    from drift_experiments.experiment import check
+    from drift_experiments.provenance import provenance
+    from drift_policy.dagger.store import read_episode
+    from drift_policy.dagger.windows import WindowSampler
+    from drift_policy.dagger.world import World
+
+    store = EpisodeDataset.open(source / "online.zarr")
+    total = len(store) if iterations is None else min(iterations, len(store))
+    if total == 0:
+        raise ValueError(f"replay: the source run {source} holds no online episode")
+    online_epochs = settings.config.online_epochs
+    boot = dataclasses.replace(
+        settings,
+        config=dataclasses.replace(settings.config, online_iterations=0),
+        output=dataclasses.replace(settings.output, run_dir=str(out / "bootstrap"), videos=0,
+                                   plots=False),
+    )  # fmt: skip
+    settings = build.resolve_device(boot)
+    check(settings)
+    if settings.output.threads is not None:
+        torch.set_num_threads(settings.output.threads)
+    out.mkdir(parents=True, exist_ok=True)
+    if bootstrap_from is not None and not (out / "bootstrap").exists():
+        import shutil
+
+        shutil.copytree(bootstrap_from, out / "bootstrap")
+    runner = build.make_runner(settings, World.single(), provenance=provenance())
+    bootstrap = runner.run()  # a finished bootstrap is restored, not retrained
+    if before_online is not None:
+        before_online(runner)
+    trainer, sampler = runner.trainer, runner.sampler
+    obs_names = runner.obs_names
+    acting = trainer.ema.averaged if trainer.ema is not None else trainer.policy
+    lines, log = [], out / "replay.jsonl"
+    log.write_text("")
+    horizons = (runner.policy.obs_horizon, runner.policy.pred_horizon, runner.policy.action_horizon)
+    ct = 0.0
+    for index in range(total):
+        obs, actions, labels = read_episode(store, index, obs_names)
+        ahead = WindowSampler(*horizons)
+        ahead.add_episode(obs, actions, labels)
+        before = prequential_loss(acting, ahead, 1_000_003 * (index + 1), noise_draws,
+                                  runner.device)  # fmt: skip
+        sampler.add_episode(obs, actions, labels)
+        unit = trainer.train(sampler, online_epochs)
+        ct += unit.ct_s
+        line = {
+            "iteration": index + 1,
+            "loss": unit.loss,
+            "prequential_loss": before,
+            "episode_windows": len(ahead),
+            "episode_labels": int(labels.sum()),
+            "rank": trainer.rank(),
+            "trainable": trainer.trainable(),
+            "ct_s": ct,
+        }
+        lines.append(line)
+        with log.open("a") as f:
+            f.write(json.dumps(line) + "\n")
+    summary: dict[str, Any] = {
+        "settings": settings.experiment(),
+        "source": str(source),
+        "iterations": total,
+        "noise_draws": noise_draws,
+        "bootstrap_eval_success_rate": _last_eval(runner.run_dir / "metrics.jsonl"),
+        "loss_mean": float(np.mean([x["loss"] for x in lines])),
+        "prequential_loss_mean": _mean([x["prequential_loss"] for x in lines]),
+        "prequential_loss_geomean": _geomean([x["prequential_loss"] for x in lines]),
+        "ct_s": ct,
+        "provenance": provenance(),
+        "bootstrap_ct_s": bootstrap.get("ct_s"),
+        "written": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+    torch.save(trainer.state_dict(), out / "final.pt")
+    if evaluate:
+        if eval_episodes is not None:
+            runner.config = dataclasses.replace(runner.config, eval_episodes=eval_episodes)
+        figures = runner.evaluate()
+        summary["eval_success_rate"] = figures.get("eval_success_rate")
+        summary["eval_successes"] = figures.get("eval_successes")
+        summary["eval_seeds"] = figures.get("eval_seeds")
+    runner.online.close()  # type: ignore[attr-defined]
+    runner.env.close()
+    (out / "summary.json").write_text(json.dumps(as_json(summary), indent=2) + "\n")
+    return summary
+
+
+def _mean(values: list[float | None]) -> float | None:
+    kept = [v for v in values if v is not None]
+    return float(np.mean(kept)) if kept else None
+
+
+def _geomean(values: list[float | None]) -> float | None:
+    kept = [v for v in values if v is not None and v > 0]
+    return float(math.exp(np.mean(np.log(kept)))) if kept else None
+
+
+def _last_eval(metrics: Path) -> float | None:
+    rate = None
+    if metrics.exists():
+        for text in metrics.read_text().splitlines():
+            record = json.loads(text)
+            rate = record.get("eval_success_rate", rate)
+    return rate
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    first = argparse.ArgumentParser(
+        prog="python -m drift_experiments.replay", description=__doc__.split("\n\n")[0]
+    )
+    first.add_argument("--source", type=Path, required=True, help="a finished run folder")
+    first.add_argument("--replay-out", type=Path, required=True, help="where to write")
+    first.add_argument("--noise-draws", type=int, default=4)
+    first.add_argument("--iterations", type=int, default=None)
+    first.add_argument("--evaluate", action="store_true", help="evaluate the final policy")
+    first.add_argument(
+        "--replay-eval-episodes",
+        type=int,
+        default=None,
+        help="episodes of that evaluation (default: the config's)",
+    )
+    first.add_argument(
+        "--bootstrap-from",
+        type=Path,
+        default=None,
+        help="a finished bootstrap folder of the same learner to start from",
+    )
+    known, rest = first.parse_known_args(argv)
+    if known.noise_draws < 1:
+        raise SystemExit(f"--noise-draws must be >= 1, got {known.noise_draws}")
+    settings = parse_settings(rest, prog="python -m drift_experiments.replay")
+    summary = replay(settings, known.source, known.replay_out, known.noise_draws,
+                     known.evaluate, known.iterations, known.bootstrap_from,
+                     eval_episodes=known.replay_eval_episodes)  # fmt: skip
+    shown = {k: v for k, v in summary.items() if not isinstance(v, (list, dict))}
+    print(json.dumps(shown, indent=2))
+    return summary
+
+
+if __name__ == "__main__":
+    main()
