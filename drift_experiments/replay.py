@@ -65,6 +65,77 @@ def prequential_loss(
     return float(np.mean(losses))
 
 
+ONLINE_HELP = (
+    "how the learner trains online: as-run (as its own run would); reseed:K (new batch and "
+    "noise streams, seed K: the A/A control); rank:R (rank-modulated at rank R from the "
+    "switch, every layer at min(R, its full rank), moments carried; rank:max-1 puts every "
+    "layer one below its full rank); lora:R (LoRA adapters of rank R on the merged weights "
+    "from the switch, as drift-dagger-lora)"
+)
+
+
+def parse_online(spec: str) -> tuple[str, int | None]:
+    """``"as-run"``, ``"reseed:K"``, ``"rank:R"``, ``"rank:max-1"`` or ``"lora:R"`` as
+    (kind, number); ``rank:max-1`` gives number None. A ValueError names a bad spec."""
+    kind, _, value = spec.partition(":")
+    if kind == "as-run" and not value:
+        return kind, None
+    if kind == "rank" and value == "max-1":
+        return kind, None
+    if kind in ("reseed", "rank", "lora") and value.isdigit():
+        number = int(value)
+        if kind == "reseed" or number >= 1:
+            return kind, number
+    raise ValueError(f"replay: online must be as-run, reseed:K, rank:R, rank:max-1 or lora:R "
+                     f"(R >= 1), got {spec!r}")  # fmt: skip
+
+
+def change_online(runner: Any, spec: str) -> str:
+    """Apply ``spec`` (:func:`parse_online`) to a bootstrapped runner's learner, as the loop's
+    switch to online adaptation would; what it did, in words."""
+    import drift_policy as dp
+    from drift_policy.dagger.adapters import LoRAAtSwitch, Modulated
+
+    kind, number = parse_online(spec)
+    trainer = runner.trainer
+    module, config = trainer.module, trainer.config
+    if kind == "as-run":
+        return "as its own run"
+    if kind == "reseed":
+        trainer.rng = np.random.default_rng([number, 1])
+        trainer.train_gen.manual_seed(1_000_000 + number)
+        return f"batch and noise streams reseeded with {number}"
+    if kind == "rank":
+        if not dp.modulated_layers(module):
+            dp.modulate(module)
+        for _, layer in dp.modulated_layers(module):
+            rank = layer.max_rank - 1 if number is None else number
+            dp.set_rank(layer, max(1, rank), optimizer=trainer.optimizer)
+        trainer.plan = Modulated(config, trainer.plan.full_rank)
+        ranks = sorted({layer.current_rank for _, layer in dp.modulated_layers(module)})
+        return f"rank-modulated, layer ranks {ranks}"
+    assert number is not None
+    if dp.modulated_layers(module):
+        # merged weights: the factors leave the optimizer; the adapters enter it fresh
+        dp.demodulate(module)
+        trainer.optimizer = _rebuilt(trainer.optimizer, list(trainer.policy.parameters()))
+    dp.inject_lora(module, number, alpha=config.lora_alpha, optimizer=trainer.optimizer)
+    trainer.plan = LoRAAtSwitch(config, trainer.plan.full_rank)
+    return f"LoRA adapters of rank {number} on the merged weights"
+
+
+def _rebuilt(optimizer: Any, parameters: list[Any]) -> Any:
+    """A fresh optimizer of the same class and settings over the module's parameters now,
+    keeping the state of those it held before."""
+    held = {id(p) for group in optimizer.param_groups for p in group["params"]}
+    trainable = [p for p in parameters if p.requires_grad]
+    new = type(optimizer)(trainable, **optimizer.defaults)
+    for p in trainable:
+        if id(p) in held and p in optimizer.state:
+            new.state[p] = optimizer.state[p]
+    return new
+
+
 def replay(
     settings: Settings,
     source: Path,
@@ -73,12 +144,15 @@ def replay(
     evaluate: bool = False,
     iterations: int | None = None,
     bootstrap_from: Path | None = None,
-    before_online: Any = None,
+    online: str = "as-run",
     eval_episodes: int | None = None,
 ) -> dict[str, Any]:
-    """Bootstrap the learner of ``settings`` into ``out/bootstrap``, then train it on the
-    online episodes of the run folder ``source``; writes ``out/replay.jsonl`` (one line per
-    iteration) and ``out/summary.json``, and returns the summary."""
+    """Bootstrap the learner of ``settings`` into ``out/bootstrap`` (or start from a copy of
+    ``bootstrap_from``, a finished bootstrap of the same learner), change its online training
+    as ``online`` says (:func:`change_online`), then train it on the online episodes of the
+    run folder ``source``; writes ``out/replay.jsonl`` (one line per iteration),
+    ``out/final.pt`` (the trainer's state) and ``out/summary.json``, and returns the
+    summary."""
     import dataclasses
 
     import torch
@@ -91,6 +165,7 @@ def replay(
     from drift_policy.dagger.windows import WindowSampler
     from drift_policy.dagger.world import World
 
+    parse_online(online)  # refused before anything runs
     store = EpisodeDataset.open(source / "online.zarr")
     total = len(store) if iterations is None else min(iterations, len(store))
     if total == 0:
@@ -113,8 +188,7 @@ def replay(
         shutil.copytree(bootstrap_from, out / "bootstrap")
     runner = build.make_runner(settings, World.single(), provenance=provenance())
     bootstrap = runner.run()  # a finished bootstrap is restored, not retrained
-    if before_online is not None:
-        before_online(runner)
+    change = change_online(runner, online)
     trainer, sampler = runner.trainer, runner.sampler
     obs_names = runner.obs_names
     acting = trainer.ema.averaged if trainer.ema is not None else trainer.policy
@@ -149,6 +223,8 @@ def replay(
         "source": str(source),
         "iterations": total,
         "noise_draws": noise_draws,
+        "online": online,
+        "online_change": change,
         "bootstrap_eval_success_rate": _last_eval(runner.run_dir / "metrics.jsonl"),
         "loss_mean": float(np.mean([x["loss"] for x in lines])),
         "prequential_loss_mean": _mean([x["prequential_loss"] for x in lines]),
@@ -200,6 +276,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     first.add_argument("--noise-draws", type=int, default=4)
     first.add_argument("--iterations", type=int, default=None)
     first.add_argument("--evaluate", action="store_true", help="evaluate the final policy")
+    first.add_argument("--online", default="as-run", help=ONLINE_HELP)
     first.add_argument(
         "--replay-eval-episodes",
         type=int,
@@ -215,10 +292,14 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     known, rest = first.parse_known_args(argv)
     if known.noise_draws < 1:
         raise SystemExit(f"--noise-draws must be >= 1, got {known.noise_draws}")
+    try:
+        parse_online(known.online)
+    except ValueError as error:
+        raise SystemExit(str(error)) from None
     settings = parse_settings(rest, prog="python -m drift_experiments.replay")
     summary = replay(settings, known.source, known.replay_out, known.noise_draws,
                      known.evaluate, known.iterations, known.bootstrap_from,
-                     eval_episodes=known.replay_eval_episodes)  # fmt: skip
+                     online=known.online, eval_episodes=known.replay_eval_episodes)  # fmt: skip
     shown = {k: v for k, v in summary.items() if not isinstance(v, (list, dict))}
     print(json.dumps(shown, indent=2))
     return summary

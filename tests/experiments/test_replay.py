@@ -68,3 +68,42 @@ def test_a_source_without_online_episodes_is_refused(source, tmp_path):
     run(dataclasses.replace(smoke(out, empty, "hg-dagger"), config=no_online))
     with pytest.raises(ValueError, match="holds no online episode"):
         replay(smoke(out, None, "drift-dagger"), empty, tmp_path / "r")
+
+
+@pytest.mark.parametrize(
+    ("online", "said", "fewer"),
+    [("rank:8", "layer ranks [8]", True), ("rank:max-1", "layer ranks [9, 15, 31, 63]", False),
+     ("lora:4", "LoRA adapters of rank 4", True)],
+)  # fmt: skip
+def test_online_changes_apply_at_the_switch(source, online, said, fewer):
+    """A full-rank learner changed at the switch: rank-modulated (every layer at min(R, its
+    full rank), or one below it: more numbers than dense) or with LoRA adapters."""
+    out, run_dir = source
+    name = online.replace(":", "-")
+    plain = replay(smoke(out, None, "hg-dagger"), run_dir, out / "hg-replay", iterations=1)
+    changed = replay(smoke(out, None, "hg-dagger"), run_dir, out / name, iterations=1,
+                     bootstrap_from=out / "hg-replay" / "bootstrap", online=online)  # fmt: skip
+    assert said in changed["online_change"]
+    assert plain["online_change"] == "as its own run"
+
+    def trainable(folder: str) -> int:
+        return json.loads((out / folder / "replay.jsonl").read_text().splitlines()[0])["trainable"]
+
+    assert (trainable(name) < trainable("hg-replay")) == fewer
+    assert trainable(name) != trainable("hg-replay")
+
+
+def test_reseeding_draws_other_batches(source):
+    out, run_dir = source
+    base = out / "hg-replay" / "bootstrap"
+    runs = [replay(smoke(out, None, "hg-dagger"), run_dir, out / f"reseed-{k}", iterations=2,
+                   bootstrap_from=base, online=f"reseed:{k}") for k in (1, 1, 2)]  # fmt: skip
+    losses = [r["loss_mean"] for r in runs]
+    assert losses[0] == losses[1] != losses[2]
+
+
+@pytest.mark.parametrize("spec", ["rank:0", "lora", "bogus", "reseed:x"])
+def test_a_bad_online_change_is_refused(source, tmp_path, spec):
+    out, run_dir = source
+    with pytest.raises(ValueError, match="online must be"):
+        replay(smoke(out, None, "hg-dagger"), run_dir, tmp_path / "r", online=spec)
