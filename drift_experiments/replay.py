@@ -21,6 +21,7 @@ seeds.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import time
@@ -30,9 +31,10 @@ from typing import Any
 
 import numpy as np
 
+from drift_experiments.report import PairedOutcomes
 from drift_experiments.settings import Settings, as_json, parse_settings
 
-__all__ = ["main", "prequential_loss", "replay"]
+__all__ = ["ReplayComparison", "compare", "main", "prequential_loss", "replay"]
 
 
 def prequential_loss(
@@ -246,6 +248,84 @@ def replay(
     runner.env.close()
     (out / "summary.json").write_text(json.dumps(as_json(summary), indent=2) + "\n")
     return summary
+
+
+@dataclasses.dataclass(frozen=True)
+class ReplayComparison:
+    """A replay against a reference replay of the same source: geometric-mean ratios over
+    their common iterations (all, and after the first ``late_from``), and their final
+    evaluations paired on the evaluation seeds both have (None where they share none)."""
+
+    name: str
+    iterations: int
+    loss_ratio: float
+    prequential_ratio: float
+    prequential_ratio_late: float | None
+    ct_ratio: float
+    paired: PairedOutcomes | None
+
+
+def _lines(folder: Path) -> list[dict[str, Any]]:
+    return [json.loads(t) for t in (folder / "replay.jsonl").read_text().splitlines() if t]
+
+
+def _ratio(ours: list[dict[str, Any]], base: list[dict[str, Any]], key: str) -> float | None:
+    values = [(x[key], y[key]) for x, y in zip(ours, base, strict=False)]
+    pairs = [(x, y) for x, y in values if x is not None and y is not None and x > 0 and y > 0]
+    if not pairs:
+        return None
+    return float(math.exp(np.mean([math.log(x / y) for x, y in pairs])))
+
+
+def compare(reference: Path, folder: Path, late_from: int = 10) -> ReplayComparison:
+    """``folder``'s replay against ``reference``'s (both of one source: refused otherwise)."""
+    ref_summary = json.loads((reference / "summary.json").read_text())
+    summary = json.loads((folder / "summary.json").read_text())
+    if Path(ref_summary["source"]).resolve() != Path(summary["source"]).resolve():
+        raise ValueError(
+            f"compare: {folder} replays {summary['source']}, {reference} replays "
+            f"{ref_summary['source']}: not the same episodes"
+        )
+    base, ours = _lines(reference), _lines(folder)
+    n = min(len(base), len(ours))
+    base, ours = base[:n], ours[:n]
+    paired = None
+    mine, theirs = (
+        dict(zip(x.get("eval_seeds") or [], x.get("eval_successes") or [], strict=True))
+        for x in (summary, ref_summary)
+    )
+    common = sorted(set(mine) & set(theirs))  # the evaluation seeds both were scored on
+    if common:
+        a, b = [mine[k] for k in common], [theirs[k] for k in common]
+        paired = PairedOutcomes(len(common), sum(a), sum(b),
+                                sum(x and not y for x, y in zip(a, b, strict=True)),
+                                sum(y and not x for x, y in zip(a, b, strict=True)))  # fmt: skip
+    loss, preq = _ratio(ours, base, "loss"), _ratio(ours, base, "prequential_loss")
+    late = _ratio(ours[late_from:], base[late_from:], "prequential_loss")
+    ct = ours[-1]["ct_s"] / base[-1]["ct_s"] if n else float("nan")
+    assert loss is not None and preq is not None
+    return ReplayComparison(folder.name, n, loss, preq, late, ct, paired)
+
+
+def comparison_table(reference: Path, folders: list[Path], late_from: int = 10) -> str:
+    """A markdown table of :func:`compare` for each of ``folders`` against ``reference``."""
+    rows = [
+        "| replay | iterations | loss | prequential | prequential, late | CT | success "
+        f"(this / {reference.name}) | only this | only {reference.name} | p |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for folder in folders:
+        c = compare(reference, folder, late_from)
+        late = "-" if c.prequential_ratio_late is None else f"{c.prequential_ratio_late:.3f}"
+        if c.paired is None:
+            tail = "- | - | - | -"
+        else:
+            p = c.paired
+            tail = (f"{p.a_successes} / {p.b_successes} of {p.pairs} | {p.only_a} | "
+                    f"{p.only_b} | {p.p_value:.3f}")  # fmt: skip
+        ratios = f"{c.loss_ratio:.3f} | {c.prequential_ratio:.3f} | {late} | {c.ct_ratio:.3f}"
+        rows.append(f"| {c.name} | {c.iterations} | {ratios} | {tail} |")
+    return "\n".join(rows) + "\n"
 
 
 def _mean(values: list[float | None]) -> float | None:

@@ -107,3 +107,44 @@ def test_a_bad_online_change_is_refused(source, tmp_path, spec):
     out, run_dir = source
     with pytest.raises(ValueError, match="online must be"):
         replay(smoke(out, None, "hg-dagger"), run_dir, tmp_path / "r", online=spec)
+
+
+def _fake_replay(folder: Path, source: str, losses: list[float], preq: list[float],
+                 successes: list[bool] | None, seeds: list[int] | None = None) -> Path:  # fmt: skip
+    folder.mkdir(parents=True)
+    lines = [{"iteration": i + 1, "loss": a, "prequential_loss": b, "ct_s": 10.0 * (i + 1)}
+             for i, (a, b) in enumerate(zip(losses, preq, strict=True))]  # fmt: skip
+    (folder / "replay.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
+    summary: dict = {"source": source}
+    if successes is not None:
+        seeds = seeds or list(range(100000, 100000 + len(successes)))
+        summary |= {"eval_successes": successes, "eval_seeds": seeds}
+    (folder / "summary.json").write_text(json.dumps(summary))
+    return folder
+
+
+def test_comparison_on_a_synthetic_tree_with_a_known_answer(tmp_path):
+    from drift_experiments.replay import compare, comparison_table
+
+    ref = _fake_replay(tmp_path / "ref", "/src", [1.0, 2.0, 4.0], [1.0, 1.0, 1.0],
+                       [True] * 9 + [False])  # fmt: skip
+    # twice the loss, half the prequential loss on iterations 2-3, 8 successes where ref has
+    # 9: two pairs only ref wins, one only this one wins
+    other = _fake_replay(tmp_path / "other", "/src", [2.0, 4.0, 8.0], [1.0, 0.5, 0.5],
+                         [True] * 7 + [False, False, True])  # fmt: skip
+    found = compare(ref, other, late_from=1)
+    assert found.loss_ratio == pytest.approx(2.0)
+    assert found.prequential_ratio == pytest.approx(0.5 ** (2 / 3))
+    assert found.prequential_ratio_late == pytest.approx(0.5)
+    assert found.paired is not None
+    assert (found.paired.pairs, found.paired.a_successes, found.paired.b_successes) == (10, 8, 9)
+    assert (found.paired.only_a, found.paired.only_b) == (1, 2)
+    assert found.paired.p_value == pytest.approx(1.0)
+    assert "| other | 3 | 2.000 |" in comparison_table(ref, [other], late_from=1)
+    # evaluated on other seeds: only the common ones pair
+    shifted = _fake_replay(tmp_path / "shifted", "/src", [1.0] * 3, [1.0] * 3, [False] * 10,
+                           seeds=list(range(100005, 100015)))  # fmt: skip
+    assert compare(ref, shifted).paired.pairs == 5  # type: ignore[union-attr]
+    foreign = _fake_replay(tmp_path / "foreign", "/elsewhere", [1.0] * 3, [1.0] * 3, None)
+    with pytest.raises(ValueError, match="not the same episodes"):
+        compare(ref, foreign)
