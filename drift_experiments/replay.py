@@ -111,7 +111,7 @@ def change_online(runner: Any, spec: str) -> str:
         if not dp.modulated_layers(module):
             dp.modulate(module)
         for _, layer in dp.modulated_layers(module):
-            rank = layer.max_rank - 1 if number is None else number
+            rank = layer.max_rank - 1 if number is None else min(number, layer.max_rank)
             dp.set_rank(layer, max(1, rank), optimizer=trainer.optimizer)
         trainer.plan = Modulated(config, trainer.plan.full_rank)
         ranks = sorted({layer.current_rank for _, layer in dp.modulated_layers(module)})

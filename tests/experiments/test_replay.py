@@ -73,6 +73,7 @@ def test_a_source_without_online_episodes_is_refused(source, tmp_path):
 @pytest.mark.parametrize(
     ("online", "said", "fewer"),
     [("rank:8", "layer ranks [8]", True), ("rank:max-1", "layer ranks [9, 15, 31, 63]", False),
+     ("rank:12", "layer ranks [10, 12]", True),
      ("lora:4", "LoRA adapters of rank 4", True)],
 )  # fmt: skip
 def test_online_changes_apply_at_the_switch(source, online, said, fewer):
