@@ -339,12 +339,11 @@ def _geomean(values: list[float | None]) -> float | None:
 
 
 def _last_eval(metrics: Path) -> float | None:
-    rate = None
-    if metrics.exists():
-        for text in metrics.read_text().splitlines():
-            record = json.loads(text)
-            rate = record.get("eval_success_rate", rate)
-    return rate
+    """The last evaluation's success rate in a metrics file (None without one)."""
+    from drift_policy.dagger import read_metrics
+
+    rates = [r["eval_success_rate"] for r in read_metrics(metrics) if "eval_success_rate" in r]
+    return rates[-1] if rates else None
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
