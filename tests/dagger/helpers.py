@@ -1,8 +1,16 @@
 """Helpers for the DAgger tests: a small policy whose loss has no randomness and a window
 sampler of random episodes (for trainer tests), and a scripted expert whose next action the
-learner can read before the gate compares the two."""
+learner can read before the gate compares the two; killing a run's process during its online
+phase (for the resume tests)."""
 
 from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+from collections.abc import Callable
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -70,3 +78,32 @@ class PeekingExpert:
         self._next = None
         self.acts += 1
         return action
+
+
+def kill_during_online(
+    command: list[str],
+    env: dict[str, str],
+    run_dir: Path,
+    deadline_s: float,
+    kill: Callable[[int], None] = lambda pid: os.kill(pid, signal.SIGKILL),
+) -> int:
+    """Start ``command`` twice, each time killing it (``kill(pid)``) shortly after its metrics
+    file holds 3, then 5 lines (inside the next online iteration); how many kills landed
+    (a run that finished first was not killed)."""
+    kills = 0
+    metrics = run_dir / "metrics.jsonl"
+    for wait_lines in (3, 5):
+        proc = subprocess.Popen(
+            command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        )
+        deadline = time.monotonic() + deadline_s
+        while time.monotonic() < deadline and proc.poll() is None:
+            if metrics.exists() and len(metrics.read_text().splitlines()) >= wait_lines:
+                break
+            time.sleep(0.05)
+        time.sleep(0.3)  # somewhere inside the next iteration
+        if proc.poll() is None:
+            kill(proc.pid)
+            kills += 1
+        proc.wait()
+    return kills

@@ -21,7 +21,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import gymnasium as gym
@@ -33,7 +32,7 @@ import drift_envs
 from drift_policy.dagger import DaggerConfig, World, evaluate_waves, read_metrics
 from drift_policy.dagger.training import Trainer
 from drift_policy.ema import plain_copy
-from tests.dagger.helpers import DeterministicPolicy, window_sampler
+from tests.dagger.helpers import DeterministicPolicy, kill_during_online, window_sampler
 from tests.envs.helpers import EXAMPLES
 from tests.multiprocess import run_processes
 
@@ -280,25 +279,10 @@ def test_torchrun_smoke_run_killed_resumes_to_the_uninterrupted_run(tmp_path, al
     assert summary["ct_s"] == ct[-1] > summary["ct_offline_s"] + summary["ct_online_s"]
 
     killed = tmp_path / "killed"
-    kills = 0
-    for wait_lines in (3, 5):  # the whole job killed during the online phase, twice
-        job = subprocess.Popen(
-            _command(out, killed, algo),
-            env=env,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-        )
-        metrics = killed / "metrics.jsonl"
-        deadline = time.monotonic() + 300
-        while time.monotonic() < deadline and job.poll() is None:
-            if metrics.exists() and len(metrics.read_text().splitlines()) >= wait_lines:
-                break
-            time.sleep(0.05)
-        time.sleep(0.3)
-        if job.poll() is None:
-            _kill_job(job.pid)
-            kills += 1
-        job.wait()
+    # the whole job killed during the online phase, twice
+    kills = kill_during_online(
+        _command(out, killed, algo), env, killed, deadline_s=300, kill=_kill_job
+    )
     assert kills >= 1
     done = subprocess.run(
         _command(out, killed, algo), env=env, capture_output=True, text=True, timeout=600

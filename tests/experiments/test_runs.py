@@ -9,10 +9,8 @@ import dataclasses
 import itertools
 import json
 import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import imageio.v2 as imageio
@@ -24,6 +22,7 @@ import drift_envs
 from drift_envs.data import EpisodeDataset
 from drift_experiments import PRESETS, Output, Settings, run
 from drift_policy.dagger import read_metrics
+from tests.dagger.helpers import kill_during_online
 
 REPOSITORY = Path(__file__).resolve().parents[2]
 
@@ -257,25 +256,8 @@ def test_killed_run_resumes_to_the_same_dataset(out, tmp_path, algo):
     subprocess.run(_command(out, whole, algo), check=True, env=env, capture_output=True)
 
     killed = tmp_path / "killed"
-    kills = 0
-    for wait_lines in (3, 5):  # killed during the online phase, twice
-        proc = subprocess.Popen(
-            _command(out, killed, algo),
-            env=env,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-        )
-        metrics = killed / "metrics.jsonl"
-        deadline = time.monotonic() + 240
-        while time.monotonic() < deadline and proc.poll() is None:
-            if metrics.exists() and len(metrics.read_text().splitlines()) >= wait_lines:
-                break
-            time.sleep(0.05)
-        time.sleep(0.3)  # somewhere inside the next iteration
-        if proc.poll() is None:
-            os.kill(proc.pid, signal.SIGKILL)
-            kills += 1
-        proc.wait()
+    # killed during the online phase, twice
+    kills = kill_during_online(_command(out, killed, algo), env, killed, deadline_s=240)
     assert kills >= 1
     # The last part runs with other display options: they do not block the resume.
     display = ("--progress", "--plots", "--videos=1")
