@@ -272,9 +272,7 @@ def _lines(folder: Path) -> list[dict[str, Any]]:
 def _ratio(ours: list[dict[str, Any]], base: list[dict[str, Any]], key: str) -> float | None:
     values = [(x[key], y[key]) for x, y in zip(ours, base, strict=False)]
     pairs = [(x, y) for x, y in values if x is not None and y is not None and x > 0 and y > 0]
-    if not pairs:
-        return None
-    return float(math.exp(np.mean([math.log(x / y) for x, y in pairs])))
+    return _geomean([x / y for x, y in pairs])
 
 
 def compare(reference: Path, folder: Path, late_from: int = 10) -> ReplayComparison:
