@@ -73,7 +73,7 @@ def weight_change(run_dir: Path, flags: list[str]) -> list[float]:
     from torch import nn
 
     from drift_policy.adapted.layer import AdaptedLayer
-    from drift_policy.dagger import DaggerConfig, ExpertGate
+    from drift_policy.dagger import DaggerConfig, ExpertGate, resume
     from drift_policy.dagger.adapters import Structure, plan_for
 
     settings = parse_settings(flags)
@@ -82,7 +82,9 @@ def weight_change(run_dir: Path, flags: list[str]) -> list[float]:
     initial = build.make_policy(settings, env)
     trained = build.make_policy(settings, env)
     env.close()
-    saved = torch.load(run_dir / "checkpoint.pt", weights_only=False, map_location="cpu")
+    saved = resume.load(run_dir / resume.CHECKPOINT)
+    if saved is None:
+        raise FileNotFoundError(f"{run_dir} holds no {resume.CHECKPOINT}")
     fields = {**saved["config"], "gate": ExpertGate(**saved["config"]["gate"])}
     config = DaggerConfig(**fields)
     structure = Structure(**saved["state"]["structure"])

@@ -27,6 +27,7 @@ from drift_policy.adapted import Replacement
 from drift_policy.ema import EMA
 from drift_policy.exceptions import (
     AlreadyModulatedError,
+    CheckpointError,
     DriftPolicyError,
     DriftPolicyWarning,
     ExcludePatternError,
@@ -58,6 +59,7 @@ __version__ = "0.3.0"
 __all__ = [
     "EMA",
     "AlreadyModulatedError",
+    "CheckpointError",
     "DriftPolicyError",
     "DriftPolicyWarning",
     "ExcludePatternError",

@@ -46,6 +46,11 @@ class PolicyInputError(DriftPolicyError, ValueError):
     """Bad input to the reference diffusion policy: wrong shapes, missing keys, NaN values."""
 
 
+class CheckpointError(DriftPolicyError, ValueError):
+    """A checkpoint file that is not loaded: it holds objects other than tensors and plain
+    containers (loading them could run code)."""
+
+
 class StaleWrapperError(DriftPolicyError, RuntimeError):
     """A DistributedDataParallel wrapper used after the trainable tensors it registered were
     replaced (a rank change, LoRA injection or merge); see :mod:`drift_policy.distributed`."""

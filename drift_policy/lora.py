@@ -42,7 +42,12 @@ from drift_policy.optim.rebind import optimizer_given, rebind_or_warn
 
 
 class LoRALayer(AdaptedLayer):
-    """A frozen Conv1d / ConvTranspose1d / Linear plus a trainable low-rank update."""
+    """A frozen Conv1d / ConvTranspose1d / Linear plus a trainable low-rank update.
+
+    Its state dict holds ``base_weight``, ``up``, ``down``, ``bias``, ``rank`` and the merged
+    weight as ``weight``, for plain loaders (see :class:`~drift_policy.adapted.AdaptedLayer`)."""
+
+    own_weight_keys = ("base_weight", "up", "down")
 
     def __init__(
         self,
@@ -111,12 +116,21 @@ class LoRALayer(AdaptedLayer):
         self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, errors
     ):
         """Resize the adapters to the checkpoint's rank before loading."""
+        self._take_saved_weight(state_dict, prefix, errors)
         key = prefix + "rank"
         if key in state_dict and int(state_dict[key]) != self.current_rank:
             self._new_adapters(int(state_dict[key]))
         super()._load_from_state_dict(
             state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, errors
         )
+
+    def _recompose(self, parts: dict[str, Tensor]) -> Tensor | None:
+        base, up, down = (parts[k] for k in self.own_weight_keys)
+        m, n = self.matrix_shape
+        r = up.shape[-1] if up.dim() == 2 else -1
+        if (tuple(base.shape), tuple(up.shape), tuple(down.shape)) != ((m, n), (m, r), (r, n)):
+            return None
+        return torch.addmm(base, up, down, alpha=self.alpha).view(self.spec.weight_shape)
 
     def forward(self, x: Tensor, output_size: list[int] | None = None) -> Tensor:
         if output_size is not None:

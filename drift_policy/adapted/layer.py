@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 from typing import TYPE_CHECKING
 
+import torch
 from torch import Tensor, nn
 
 from drift_policy.adapted.spec import LayerSpec
@@ -66,8 +67,23 @@ class AdaptedLayer(nn.Module):
     its name in the model (for messages), and an int64 ``rank`` buffer that state dicts carry.
 
     Subclasses provide ``effective_weight()`` (the weight they compute with, shaped like the
-    plain layer's), ``weight_terms()``, ``trainable_tensors()`` and ``to_plain()``.
+    plain layer's), ``weight_terms()``, ``trainable_tensors()`` and ``to_plain()``, and name in
+    ``own_weight_keys`` the state-dict entries that hold their weight in parts.
+
+    **State dicts speak to plain loaders too.** A layer whose weight is held in parts saves,
+    beside the parts, its effective weight under the plain layer's key ``weight``. A plain
+    model (the network before :func:`~drift_policy.modulate`, a framework's
+    ``from_pretrained``) loading such a state dict therefore gets the weights the adapted
+    model computes with: loaded non-strictly it computes the same function (the parts are
+    reported as unexpected keys), loaded strictly it fails on them; it never silently keeps
+    its own initial weights. An adapted layer loading the state dict restores its parts exactly
+    and checks that the saved ``weight`` still agrees with them, so a state dict whose
+    ``weight`` was edited after saving is refused rather than half loaded.
     """
+
+    #: State-dict entries that hold the weight in parts (empty when the layer holds a plain
+    #: ``weight`` parameter).
+    own_weight_keys: tuple[str, ...] = ()
 
     spec: LayerSpec
     module_name: str
@@ -101,4 +117,56 @@ class AdaptedLayer(nn.Module):
         raise NotImplementedError
 
     def to_plain(self) -> nn.Module:
+        raise NotImplementedError
+
+    # -- state dicts ------------------------------------------------------------------------
+
+    def _save_to_state_dict(self, destination, prefix, keep_vars):  # type: ignore[no-untyped-def]
+        super()._save_to_state_dict(destination, prefix, keep_vars)
+        if "weight" not in self._parameters:
+            with torch.no_grad():
+                destination[prefix + "weight"] = self.effective_weight().detach()
+
+    def _take_saved_weight(self, state_dict: dict, prefix: str, errors: list[str]) -> None:
+        """Remove the ``weight`` entry that :meth:`_save_to_state_dict` wrote beside the parts
+        (the parts restore the layer), after checking that it is still their sum.
+
+        Call from ``_load_from_state_dict`` once the layer has the checkpoint's shapes, with
+        the loader's own filtered copy of the state dict. Does nothing when the state dict
+        holds a plain layer's ``weight`` only, or only the parts.
+        """
+        key = prefix + "weight"
+        parts = [prefix + k for k in self.own_weight_keys]
+        if (
+            key not in state_dict
+            or not self.own_weight_keys
+            or not all(k in state_dict for k in parts)
+        ):
+            return
+        saved = state_dict.pop(key)
+        with torch.no_grad():
+            recomposed = self._recompose({k: state_dict[prefix + k] for k in self.own_weight_keys})
+        if recomposed is None or tuple(saved.shape) != tuple(recomposed.shape):
+            errors.append(
+                f"{key}: shape {tuple(saved.shape)} does not match the parts "
+                f"{', '.join(self.own_weight_keys)} of module {self.module_name!r}"
+            )
+            return
+        saved = saved.detach().to(device=recomposed.device, dtype=recomposed.dtype)
+        scale = float(recomposed.abs().max()) if recomposed.numel() else 0.0
+        gap = float((saved - recomposed).abs().max()) if recomposed.numel() else 0.0
+        # Rounding only (another device or thread count recomposing): a few units in the last
+        # place of the dtype, relative to the largest weight.
+        tolerance = max(1e-4, 4 * torch.finfo(recomposed.dtype).eps) * max(scale, 1e-30)
+        if not gap <= tolerance:
+            errors.append(
+                f"{key} disagrees with the parts {', '.join(self.own_weight_keys)} of module "
+                f"{self.module_name!r} (max difference {gap:.3g}, weights up to {scale:.3g}): "
+                "the state dict was changed after saving. Delete the weight entry to load the "
+                "parts, or the parts to load the weight"
+            )
+
+    def _recompose(self, parts: dict[str, Tensor]) -> Tensor | None:
+        """The effective weight (the plain layer's shape) from the state-dict parts named in
+        ``own_weight_keys``, or None if they do not fit together."""
         raise NotImplementedError

@@ -22,6 +22,7 @@ one.
 from __future__ import annotations
 
 import os
+import pickle
 import random
 import secrets
 from pathlib import Path
@@ -33,6 +34,7 @@ import torch
 from drift_policy.dagger.metrics import MetricsLog
 from drift_policy.dagger.state import RunState
 from drift_policy.dagger.store import EpisodeStore
+from drift_policy.exceptions import CheckpointError
 
 CHECKPOINT = "checkpoint.pt"
 
@@ -57,11 +59,23 @@ def save_atomically(state: dict[str, Any], path: str | os.PathLike[str]) -> None
 
 def load(path: str | os.PathLike[str], mmap: bool = False) -> dict[str, Any] | None:
     """The checkpoint at ``path``, or None if there is none (``mmap``: tensors are mapped,
-    not read, for a cheap look at the counters)."""
+    not read, for a cheap look at the counters).
+
+    Read with ``weights_only=True``: a checkpoint holds tensors and plain containers only, so
+    a run folder from elsewhere cannot execute code when it is resumed. A file holding any
+    other object raises :class:`~drift_policy.exceptions.CheckpointError`."""
     path = Path(path)
     if not path.exists():
         return None
-    return torch.load(path, map_location="cpu", weights_only=False, mmap=mmap)
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
+    except pickle.UnpicklingError as error:
+        raise CheckpointError(
+            f"{path} is not a checkpoint this package wrote: it holds objects other than "
+            "tensors and plain containers, which are not loaded because unpickling them can "
+            f"run code. If you trust the file, read it with torch.load(weights_only=False). "
+            f"({str(error).splitlines()[0]})"
+        ) from error
 
 
 def read_state(run_dir: str | os.PathLike[str]) -> RunState | None:

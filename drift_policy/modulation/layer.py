@@ -55,7 +55,12 @@ def _all_finite(tensor: Tensor) -> bool:
 
 
 class RankModulated(AdaptedLayer):
-    """A rank-modulated Conv1d / ConvTranspose1d / Linear (build with :meth:`from_layer`)."""
+    """A rank-modulated Conv1d / ConvTranspose1d / Linear (build with :meth:`from_layer`).
+
+    Below full rank its state dict holds ``u``, ``s``, ``vh``, ``w_frozen``, ``bias``, ``rank``
+    and the effective weight as ``weight``, for plain loaders (see :class:`AdaptedLayer`)."""
+
+    own_weight_keys = ("u", "s", "vh", "w_frozen")
 
     def __init__(
         self,
@@ -228,6 +233,7 @@ class RankModulated(AdaptedLayer):
 
         ``state_dict`` is the loader's own filtered copy for this module, so entries can be
         rewritten here."""
+        self._take_saved_weight(state_dict, prefix, errors)
         key = prefix + "rank"
         if key in state_dict:
             rank = int(state_dict[key])
@@ -275,6 +281,15 @@ class RankModulated(AdaptedLayer):
             state_dict[prefix + name] = value
         del state_dict[prefix + "weight"]
         return True
+
+    def _recompose(self, parts: dict[str, Tensor]) -> Tensor | None:
+        u, s, vh, frozen = (parts[k] for k in self.own_weight_keys)
+        m, n = self.matrix_shape
+        r = u.shape[-1] if u.dim() == 2 else -1
+        shapes = (tuple(u.shape), tuple(s.shape), tuple(vh.shape), tuple(frozen.shape))
+        if shapes != ((m, r), (r,), (r, n), (m, n)):
+            return None
+        return torch.addmm(frozen, u * s, vh).view(self.spec.weight_shape)
 
     def _reshape_for(self, rank: int, state_dict: dict, prefix: str) -> None:
         m, n = self.matrix_shape

@@ -248,7 +248,7 @@ def _kill_job(pid: int) -> None:
 
 
 def _weights(run_dir: Path) -> dict:
-    return torch.load(run_dir / "checkpoint.pt", weights_only=False)["trainer"]["policy"]
+    return torch.load(run_dir / "checkpoint.pt", weights_only=True)["trainer"]["policy"]
 
 
 @pytest.mark.slow

@@ -315,3 +315,27 @@ def test_successes_first_keeps_what_it_says(out, tmp_path, capsys):
     assert "eval_seed200000.mp4: failure" in printed and "eval_seed200001.mp4: failure" in printed
     assert "kept eval_seed200000.mp4: 0 of 2 filmed episodes succeeded" in printed
     assert [p.name for p in (run_dir / "videos").iterdir()] == ["eval_seed200000.mp4"]
+
+
+class _RunsCodeWhenUnpickled:
+    """An object whose unpickling would create a file: what a hostile checkpoint carries."""
+
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self):
+        return (Path.touch, (self.marker,))
+
+
+def test_a_checkpoint_holding_other_objects_is_refused_unloaded(out, tmp_path):
+    """Resuming loads tensors and plain containers only: a run folder whose checkpoint holds
+    any other object is refused with an error naming it, and the object's code never runs."""
+    from drift_policy import CheckpointError
+
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    marker = tmp_path / "code-ran"
+    torch.save({"state": {}, "payload": _RunsCodeWhenUnpickled(marker)}, run_dir / "checkpoint.pt")
+    with pytest.raises(CheckpointError, match=r"checkpoint\.pt is not a checkpoint this package"):
+        run(smoke(out, run_dir))
+    assert not marker.exists()
