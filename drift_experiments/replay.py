@@ -34,7 +34,15 @@ import numpy as np
 from drift_experiments.report import PairedOutcomes
 from drift_experiments.settings import Settings, as_json, parse_settings
 
-__all__ = ["ReplayComparison", "compare", "main", "prequential_loss", "replay"]
+__all__ = [
+    "ReplayComparison",
+    "compare",
+    "comparison_table",
+    "main",
+    "pooled_table",
+    "prequential_loss",
+    "replay",
+]
 
 
 def prequential_loss(
@@ -323,6 +331,41 @@ def comparison_table(reference: Path, folders: list[Path], late_from: int = 10) 
                     f"{p.only_b} | {p.p_value:.3f}")  # fmt: skip
         ratios = f"{c.loss_ratio:.3f} | {c.prequential_ratio:.3f} | {late} | {c.ct_ratio:.3f}"
         rows.append(f"| {c.name} | {c.iterations} | {ratios} | {tail} |")
+    return "\n".join(rows) + "\n"
+
+
+def pooled_table(sources: list[Path], reference: str = "hg", late_from: int = 10) -> str:
+    """Replays of several sources pooled by name: for each replay name other than
+    ``reference`` found in a source folder beside ``reference``, the geometric mean over those
+    sources of :func:`compare`'s prequential ratios, and the final evaluations paired per
+    source and summed (:class:`PairedOutcomes`), with the exact McNemar test of the sum."""
+    found: dict[str, list[ReplayComparison]] = {}
+    for source in sources:
+        base = source / reference
+        if not (base / "summary.json").is_file():
+            raise ValueError(f"pooled_table: {source} holds no {reference!r} replay")
+        for folder in sorted(p for p in source.iterdir() if (p / "replay.jsonl").is_file()):
+            if folder.name != reference:
+                found.setdefault(folder.name, []).append(compare(base, folder, late_from))
+    rows = [
+        f"| replay | sources | prequential | success (this / {reference}) | only this | "
+        f"only {reference} | p |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, comparisons in found.items():
+        preq = _geomean([c.prequential_ratio for c in comparisons])
+        paired = [c.paired for c in comparisons if c.paired is not None]
+        if paired:
+            total = paired[0]
+            for more in paired[1:]:
+                total = total + more
+            tail = (f"{total.a_successes} / {total.b_successes} of {total.pairs} | "
+                    f"{total.only_a} | {total.only_b} | {total.p_value:.3f}")  # fmt: skip
+        else:
+            tail = "- | - | - | -"
+        rows.append(
+            f"| {name} | {len(comparisons)} ({len(paired)} evaluated) | {preq:.3f} | {tail} |"
+        )
     return "\n".join(rows) + "\n"
 
 

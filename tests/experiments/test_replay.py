@@ -149,3 +149,23 @@ def test_comparison_on_a_synthetic_tree_with_a_known_answer(tmp_path):
     foreign = _fake_replay(tmp_path / "foreign", "/elsewhere", [1.0] * 3, [1.0] * 3, None)
     with pytest.raises(ValueError, match="not the same episodes"):
         compare(ref, foreign)
+
+
+def test_pooled_comparison_on_a_synthetic_tree_with_a_known_answer(tmp_path):
+    from drift_experiments.replay import pooled_table
+
+    # source a: ref 9/10, "x" 7/10 (only ref 3, only x 1), prequential ratio 2
+    a = tmp_path / "a"
+    _fake_replay(a / "hg", "/a", [1.0] * 2, [1.0] * 2, [True] * 9 + [False])
+    _fake_replay(a / "x", "/a", [1.0] * 2, [2.0] * 2, [True] * 6 + [False] * 3 + [True])
+    # source b: ref 10/10, "x" 4/10 (only ref 6), prequential ratio 0.5; "y" not evaluated
+    b = tmp_path / "b"
+    _fake_replay(b / "hg", "/b", [1.0] * 2, [1.0] * 2, [True] * 10)
+    _fake_replay(b / "x", "/b", [1.0] * 2, [0.5] * 2, [True] * 4 + [False] * 6)
+    _fake_replay(b / "y", "/b", [1.0] * 2, [1.5] * 2, None)
+    table = pooled_table([a, b])
+    # pooled: 20 pairs, x 11, hg 19, only x 1, only hg 9: p = 2 (1 + 10) / 2**10
+    assert "| x | 2 (2 evaluated) | 1.000 | 11 / 19 of 20 | 1 | 9 | 0.021 |" in table
+    assert "| y | 1 (0 evaluated) | 1.500 | - | - | - | - |" in table
+    with pytest.raises(ValueError, match="holds no 'hg' replay"):
+        pooled_table([a, tmp_path / "b" / "x"])
