@@ -81,8 +81,8 @@ class AdaptedLayer(nn.Module):
     ``weight`` was edited after saving is refused rather than half loaded.
     """
 
-    #: State-dict entries that hold the weight in parts (empty when the layer holds a plain
-    #: ``weight`` parameter).
+    #: The state-dict entries that hold the weight in parts, when the layer holds it so (a
+    #: rank-modulated layer at full rank holds a plain ``weight`` instead).
     own_weight_keys: tuple[str, ...] = ()
 
     spec: LayerSpec
@@ -131,9 +131,9 @@ class AdaptedLayer(nn.Module):
         """Remove the ``weight`` entry that :meth:`_save_to_state_dict` wrote beside the parts
         (the parts restore the layer), after checking that it is still their sum.
 
-        Call from ``_load_from_state_dict`` once the layer has the checkpoint's shapes, with
-        the loader's own filtered copy of the state dict. Does nothing when the state dict
-        holds a plain layer's ``weight`` only, or only the parts.
+        Call first in ``_load_from_state_dict``, with the loader's own filtered copy of the
+        state dict (the check reads only its entries). Does nothing when the state dict holds a
+        plain layer's ``weight`` only, or only the parts.
         """
         key = prefix + "weight"
         parts = [prefix + k for k in self.own_weight_keys]
@@ -155,15 +155,15 @@ class AdaptedLayer(nn.Module):
         saved = saved.detach().to(device=recomposed.device, dtype=recomposed.dtype)
         scale = float(recomposed.abs().max()) if recomposed.numel() else 0.0
         gap = float((saved - recomposed).abs().max()) if recomposed.numel() else 0.0
-        # Rounding only (another device or thread count recomposing): a few units in the last
-        # place of the dtype, relative to the largest weight.
+        # What recomposing on another device or thread count can change is rounding, far below
+        # 1e-4 of the largest weight (or a few units in the last place of a 16-bit dtype).
         tolerance = max(1e-4, 4 * torch.finfo(recomposed.dtype).eps) * max(scale, 1e-30)
         if not gap <= tolerance:
             errors.append(
                 f"{key} disagrees with the parts {', '.join(self.own_weight_keys)} of module "
                 f"{self.module_name!r} (max difference {gap:.3g}, weights up to {scale:.3g}): "
-                "the state dict was changed after saving. Delete the weight entry to load the "
-                "parts, or the parts to load the weight"
+                "the state dict was changed after saving. Delete its weight entry to load the "
+                "parts"
             )
 
     def _recompose(self, parts: dict[str, Tensor]) -> Tensor | None:
