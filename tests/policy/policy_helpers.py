@@ -5,6 +5,8 @@ cannot pick up another test folder's conftest.)"""
 
 from __future__ import annotations
 
+import io
+
 import torch
 from diffusers import UNet1DModel
 from torch import nn
@@ -51,6 +53,14 @@ def make_diffusers_unet(dtype=torch.float64, seed=0) -> UNet1DModel:
 def diffusers_inputs(batch=2, dtype=torch.float64, seed=1):
     g = torch.Generator().manual_seed(seed)
     return torch.randn(batch, 2, 64, generator=g, dtype=dtype), torch.tensor([3, 70])[:batch]
+
+
+def save_load(state: dict) -> dict:
+    """``state`` through ``torch.save`` and ``torch.load(weights_only=True)``, in memory."""
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    buffer.seek(0)
+    return torch.load(buffer, weights_only=True)
 
 
 def rel_err(a: torch.Tensor, b: torch.Tensor) -> float:

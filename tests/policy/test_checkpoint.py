@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import io
-
 import pytest
 import torch
 from policy_helpers import (
@@ -12,18 +10,12 @@ from policy_helpers import (
     make_unet,
     optimize,
     rel_err,
+    save_load,
     unet_inputs,
 )
 from torch import nn
 
 import drift_policy as dp
-
-
-def _save_load(state):
-    buffer = io.BytesIO()
-    torch.save(state, buffer)
-    buffer.seek(0)
-    return torch.load(buffer, weights_only=True)
 
 
 @pytest.mark.parametrize("rank", [1, 7, 32, 64])
@@ -33,7 +25,7 @@ def test_round_trip_into_a_fresh_model_at_another_rank(rank):
     opt = torch.optim.Adam(model.parameters(), lr=1e-2)
     inputs = unet_inputs()
     optimize(opt, lambda: model(*inputs).square().mean(), 2)
-    state = _save_load(model.state_dict())
+    state = save_load(model.state_dict())
     assert all(state[f"{n}.rank"].item() == min(rank, m) for n, (_, m) in dp.ranks(model).items())
     fresh = make_unet(seed=3)  # other weights
     dp.modulate(fresh, rank=5)  # and another rank
@@ -76,7 +68,7 @@ def test_diffusers_round_trip_and_demodulated_deployment():
     with torch.no_grad():
         y = model(x, t).sample
     fresh = dp.modulate(make_diffusers_unet(seed=9))
-    fresh.load_state_dict(_save_load(model.state_dict()))
+    fresh.load_state_dict(save_load(model.state_dict()))
     with torch.no_grad():
         assert (
             rel_err(fresh(x, t).sample, y) < 1e-13
@@ -84,7 +76,7 @@ def test_diffusers_round_trip_and_demodulated_deployment():
     plain = dp.demodulate(fresh)
     assert not any(isinstance(m, dp.RankModulated) for m in plain.modules())
     deployed = make_diffusers_unet(seed=11)
-    deployed.load_state_dict(_save_load(plain.state_dict()))  # a plain model, plain keys
+    deployed.load_state_dict(save_load(plain.state_dict()))  # a plain model, plain keys
     with torch.no_grad():
         assert rel_err(deployed(x, t).sample, y) < 1e-12
 
@@ -116,7 +108,7 @@ def test_plain_checkpoint_loads_strictly_at_any_rank(rank, network):
             return m(x, t).sample
 
     pretrained = build(seed=7, **kwargs)
-    state = _save_load(pretrained.state_dict())
+    state = save_load(pretrained.state_dict())
     model = dp.modulate(build(seed=1, **kwargs), rank=rank)
     ranks = dp.ranks(model)
     params = {id(p) for p in model.parameters()}

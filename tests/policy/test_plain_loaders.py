@@ -4,8 +4,6 @@ computes, or fails loudly; never the plain model's own initial weights."""
 
 from __future__ import annotations
 
-import io
-
 import pytest
 import torch
 from policy_helpers import (
@@ -14,18 +12,12 @@ from policy_helpers import (
     make_unet,
     optimize,
     rel_err,
+    save_load,
     unet_inputs,
 )
 from torch import nn
 
 import drift_policy as dp
-
-
-def _save_load(state):
-    buffer = io.BytesIO()
-    torch.save(state, buffer)
-    buffer.seek(0)
-    return torch.load(buffer, weights_only=True)
 
 
 def _network(name: str, dtype=torch.float64):
@@ -56,7 +48,7 @@ def test_a_plain_model_loading_non_strictly_computes_the_adapted_function(networ
     with torch.no_grad():
         expected = run(model)
     plain = build(5)  # other initial weights
-    result = plain.load_state_dict(_save_load(model.state_dict()), strict=False)
+    result = plain.load_state_dict(save_load(model.state_dict()), strict=False)
     assert not result.missing_keys  # every plain weight is in the state dict
     assert result.unexpected_keys  # the parts (and the ranks) are reported
     with torch.no_grad():
@@ -70,7 +62,7 @@ def test_the_adapted_model_restores_its_parts_exactly(adapter):
     build, run = _network("ours")
     model = build(0)
     _adapt(model, adapter, run)
-    state = _save_load(model.state_dict())
+    state = save_load(model.state_dict())
     fresh = build(3)
     if adapter == "lora":
         dp.inject_lora(fresh, rank=3, alpha=2.0)
