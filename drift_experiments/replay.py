@@ -356,9 +356,7 @@ def pooled_table(sources: list[Path], reference: str = "hg", late_from: int = 10
         preq = _geomean([c.prequential_ratio for c in comparisons])
         paired = [c.paired for c in comparisons if c.paired is not None]
         if paired:
-            total = paired[0]
-            for more in paired[1:]:
-                total = total + more
+            total = sum(paired[1:], paired[0])
             tail = (f"{total.a_successes} / {total.b_successes} of {total.pairs} | "
                     f"{total.only_a} | {total.only_b} | {total.p_value:.3f}")  # fmt: skip
         else:

@@ -99,8 +99,10 @@ class LoRALayer(AdaptedLayer):
 
     def effective_weight(self) -> Tensor:
         """``W_base + alpha * up @ down``, shaped like the plain layer's weight."""
-        matrix = torch.addmm(self.base_weight, self.up, self.down, alpha=self.alpha)
-        return matrix.view(self.spec.weight_shape)
+        return self._compose(self.base_weight, self.up, self.down)
+
+    def _compose(self, base: Tensor, up: Tensor, down: Tensor) -> Tensor:
+        return torch.addmm(base, up, down, alpha=self.alpha).view(self.spec.weight_shape)
 
     def weight_terms(self) -> tuple[Tensor, Tensor, Tensor, float]:
         """``(base_weight, up, down, alpha)``: the effective weight without recomposing."""
@@ -130,7 +132,7 @@ class LoRALayer(AdaptedLayer):
         r = up.shape[-1] if up.dim() == 2 else -1
         if (tuple(base.shape), tuple(up.shape), tuple(down.shape)) != ((m, n), (m, r), (r, n)):
             return None
-        return torch.addmm(base, up, down, alpha=self.alpha).view(self.spec.weight_shape)
+        return self._compose(base, up, down)
 
     def forward(self, x: Tensor, output_size: list[int] | None = None) -> Tensor:
         if output_size is not None:

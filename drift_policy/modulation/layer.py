@@ -118,7 +118,11 @@ class RankModulated(AdaptedLayer):
         (differentiable in the factors)."""
         if self.is_dense:
             return self.weight
-        return torch.addmm(self.w_frozen, self.u * self.s, self.vh).view(self.spec.weight_shape)
+        return self._compose(self.u, self.s, self.vh, self.w_frozen)
+
+    def _compose(self, u: Tensor, s: Tensor, vh: Tensor, frozen: Tensor) -> Tensor:
+        """``frozen + u diag(s) vh`` in the plain layer's weight shape."""
+        return torch.addmm(frozen, u * s, vh).view(self.spec.weight_shape)
 
     def weight_terms(self) -> tuple[Tensor, Tensor, Tensor, float] | None:
         """``(w_frozen, u * s, vh, 1.0)``, or None at full rank."""
@@ -289,7 +293,7 @@ class RankModulated(AdaptedLayer):
         shapes = (tuple(u.shape), tuple(s.shape), tuple(vh.shape), tuple(frozen.shape))
         if shapes != ((m, r), (r,), (r, n), (m, n)):
             return None
-        return torch.addmm(frozen, u * s, vh).view(self.spec.weight_shape)
+        return self._compose(u, s, vh, frozen)
 
     def _reshape_for(self, rank: int, state_dict: dict, prefix: str) -> None:
         m, n = self.matrix_shape
