@@ -5,6 +5,8 @@
     python benchmarks/policy_step.py --preset unet-32 --adam       # Adam implementations
     python benchmarks/policy_step.py --preset unet-32 --profile 64 # op tables of two steps
     python benchmarks/policy_step.py --preset unet-32 unet-128 --macs  # arithmetic, no timing
+    python benchmarks/policy_step.py --preset unet-128 --divisors 8 --policies uniform relative
+    python benchmarks/policy_step.py --preset unet-128 --horizon 64 --batch 32
 
 A step is what ``DaggerRunner`` times as training: ``zero_grad``, ``DiffusionPolicy.compute_loss``
 (observation encoder, DDPM noising, the U-Net), ``backward``, the optimizer step and the EMA
@@ -13,12 +15,18 @@ actions, ``environment_state`` 16), batch 64. Every configuration is its own cop
 initial policy with its own optimizer and EMA:
 
 - ``plain``: the policy as built; ``plain (a second copy)`` is an A/A control;
-- ``r = ...``: ``drift_policy.modulate(policy.noise_net, rank=r)``.
+- ``r = ...``: ``drift_policy.modulate(policy.noise_net, rank=r)`` (the uniform rank policy);
+- ``relative r_max/d``: every layer at 1/d of its own full rank
+  (``drift_policy.relative_ranks``), with ``--policies ... relative``.
+
+``--horizon`` sets the prediction horizon (the U-Net's sequence length; ours is 16, LeRobot's
+DiffusionPolicy defaults to 64).
 
 Rounds interleave ``plain, A, plain, B, ...`` (see ``bench_timing.py``); one torch thread by
 default, timed by the thread's CPU time. Inference is ``predict_action`` of the EMA policy (what
 the loop acts and evaluates with) for one observation (a rollout) and ten (an evaluation
-wave), and of the modulated policy itself. The goals are issue 13's.
+wave), and of the modulated policy itself. The goal column holds the project's targets for
+the step ratio (:data:`GOALS`), where one is set for that size, horizon, batch and policy.
 
 ``--macs`` times nothing: it counts the multiply-adds of the modulated layers in one training
 step (forward, input gradient, weight or factor gradients; batch-norm, activations, the
@@ -68,13 +76,26 @@ PRESETS = {
     "unet-256": Size((256, 512, 1024)),
     "unet-512": Size((512, 1024, 2048)),
 }
-#: Issue 13's goals: (rank divisor of r_max, highest ratio allowed).
-GOALS: dict[str, dict[int, float]] = {
-    "unet-32": {1: 1.02, 2: 1.02, 4: 1.02, 8: 1.02},
-    "unet-64": {1: 1.02, 2: 1.02, 4: 1.02, 8: 1.02},
-    "unet-128": {1: 1.02, 8: 0.78},
-    "unet-256": {1: 1.02, 8: 0.65},
+#: Targets for the step ratio, by (preset, horizon, batch, rank policy): {divisor d of r_max:
+#: highest ratio allowed at r_max / d}. Full rank may cost at most 2 % more than plain; below
+#: it, the step should shrink with the rank as far as the layers' arithmetic (``--macs``) lets.
+GOALS: dict[tuple[str, int, int, str], dict[int, float]] = {
+    ("unet-32", 16, 64, "uniform"): {1: 1.02, 2: 1.02, 4: 1.02, 8: 0.95},
+    ("unet-32", 16, 64, "relative"): {8: 0.88},
+    ("unet-64", 16, 64, "uniform"): {1: 1.02, 2: 1.02, 4: 1.02, 8: 1.02},
+    ("unet-128", 16, 64, "uniform"): {1: 1.02, 8: 0.75},
+    ("unet-128", 16, 64, "relative"): {8: 0.68},
+    ("unet-128", 64, 32, "uniform"): {8: 0.85},
+    ("unet-128", 64, 32, "relative"): {8: 0.75},
+    ("unet-256", 16, 64, "uniform"): {1: 1.02, 8: 0.65},
 }
+
+
+def goals_for(name: str, args: Args, policy_name: str) -> dict[int, float]:
+    """The targets that apply to this preset, horizon, batch and policy (often none)."""
+    return GOALS.get((name, args.horizon, args.batch, policy_name), {})
+
+
 DEFAULT_DIVISORS = (1, 2, 4, 8)
 ADAM = {"for-loop": {"foreach": False}, "foreach": {"foreach": True}, "fused": {"fused": True}}
 
@@ -87,6 +108,8 @@ class Args:
     threads: int = 1
     adam_impl: str = "fused"
     divisors: tuple[int, ...] = DEFAULT_DIVISORS
+    policies: tuple[str, ...] = ("uniform",)
+    horizon: int = 16
     inference: bool = True
     adam: bool = False
     profile: int | None = None
@@ -104,11 +127,13 @@ class Config:
     optimizer: torch.optim.Optimizer
     ema: EMA
     rank: int | None = None
+    policy_name: str = "uniform"
 
 
-def make_policy(size: Size, seed: int, device: torch.device) -> DiffusionPolicy:
+def make_policy(size: Size, seed: int, device: torch.device, horizon: int = 16) -> DiffusionPolicy:
     torch.manual_seed(seed)
     config = PolicyConfig(
+        pred_horizon=horizon,
         action_dim=ACTION_DIM,
         obs_shapes={"agent_pos": (ACTION_DIM,), "environment_state": (STATE_DIM,)},
         down_dims=size.down_dims,
@@ -123,18 +148,18 @@ def make_policy(size: Size, seed: int, device: torch.device) -> DiffusionPolicy:
         "agent_pos": torch.rand(512, 2, ACTION_DIM, generator=g) * 2 - 1,
         "environment_state": torch.rand(512, 2, STATE_DIM, generator=g) * 2 - 1,
     }
-    action = obs["agent_pos"][:, -1:] + 0.1 * torch.randn(512, 16, ACTION_DIM, generator=g)
+    action = obs["agent_pos"][:, -1:] + 0.1 * torch.randn(512, horizon, ACTION_DIM, generator=g)
     policy.fit_normalizer({"obs": obs, "action": action})
     return policy.to(device)
 
 
-def make_batch(batch: int, seed: int, device: torch.device) -> dict:
+def make_batch(batch: int, seed: int, device: torch.device, horizon: int = 16) -> dict:
     g = torch.Generator().manual_seed(seed + 1)
     obs = {
         "agent_pos": torch.rand(batch, 2, ACTION_DIM, generator=g) * 2 - 1,
         "environment_state": torch.rand(batch, 2, STATE_DIM, generator=g) * 2 - 1,
     }
-    action = obs["agent_pos"][:, -1:] + 0.1 * torch.randn(batch, 16, ACTION_DIM, generator=g)
+    action = obs["agent_pos"][:, -1:] + 0.1 * torch.randn(batch, horizon, ACTION_DIM, generator=g)
     return {"obs": {k: v.to(device) for k, v in obs.items()}, "action": action.to(device)}
 
 
@@ -145,13 +170,23 @@ def build(
     name: str,
     device: torch.device,
     path: str = "auto",
+    policy_name: str = "uniform",
 ) -> Config:
     policy = copy.deepcopy(base)
     if rank is not None:
-        dp.modulate(policy.noise_net, rank=rank)
+        modulate_at(policy.noise_net, rank, policy_name)
         set_compute_path(policy.noise_net, path)
     optimizer = torch.optim.Adam(policy.parameters(), lr=1e-4, **ADAM[adam])
-    return Config(name, policy, optimizer, EMA(policy), rank)
+    return Config(name, policy, optimizer, EMA(policy), rank, policy_name)
+
+
+def modulate_at(net: torch.nn.Module, rank: int, policy_name: str) -> None:
+    """Modulate ``net`` at the scheduled rank ``rank`` under a rank policy."""
+    if policy_name == "uniform":
+        dp.modulate(net, rank=rank)
+        return
+    dp.modulate(net)
+    dp.set_rank(net, dp.relative_ranks(net, rank / dp.max_rank(net)), optimizer=None)
 
 
 def step_fn(config: Config, batch: dict, device: torch.device) -> Callable[[], bt.Timing]:
@@ -184,12 +219,17 @@ def ranks_of(base: DiffusionPolicy, divisors: tuple[int, ...]) -> tuple[int, lis
 
 def run_preset(name: str, args: Args, device: torch.device) -> tuple[list[str], dict]:
     size = PRESETS[name]
-    base = make_policy(size, args.seed, device)
-    batch = make_batch(args.batch, args.seed, device)
+    base = make_policy(size, args.seed, device, args.horizon)
+    batch = make_batch(args.batch, args.seed, device, args.horizon)
     top, ranks = ranks_of(base, args.divisors)
     plain = build(base, None, args.adam_impl, "plain", device)
     configs = [build(base, None, args.adam_impl, "plain (a second copy)", device)]
-    configs += [build(base, r, args.adam_impl, f"r = {r}", device, args.path) for r in ranks]
+    for policy_name in args.policies:
+        for r in ranks:
+            if policy_name != "uniform" and r == top:
+                continue  # every policy is full rank at r_max
+            label = f"r = {r}" if policy_name == "uniform" else f"{policy_name} {r}/{top}"
+            configs.append(build(base, r, args.adam_impl, label, device, args.path, policy_name))
     steps = {c.name: step_fn(c, batch, device) for c in [plain, *configs]}
     for run in steps.values():  # warm-up: allocator, oneDNN primitives
         run()
@@ -197,9 +237,9 @@ def run_preset(name: str, args: Args, device: torch.device) -> tuple[list[str], 
     clock = bt.clock_for(device)
     timing = bt.interleaved(steps["plain"], {c.name: steps[c.name] for c in configs},
                             args.rounds, clock)  # fmt: skip
-    goals = GOALS.get(name, {})
     lines = [
-        f"### policy_step: {name}, U-Net {size.down_dims}, batch {args.batch}, r_max = {top}",
+        f"### policy_step: {name}, U-Net {size.down_dims}, batch {args.batch}, horizon "
+        f"{args.horizon}, r_max = {top}",
         "",
         f"plain step {timing['plain']['median_s'] * 1e3:.1f} ms (median); Adam "
         f"{args.adam_impl}; {args.rounds} rounds"
@@ -212,6 +252,7 @@ def run_preset(name: str, args: Args, device: torch.device) -> tuple[list[str], 
     results: dict = {"r_max": top, "timing": timing, "goals": {}}
     for config in [plain, *configs]:
         t = timing[config.name]
+        goals = goals_for(name, args, config.policy_name)
         divisor = None if config.rank is None else next(
             (d for d in goals if max(1, top // d) == config.rank), None
         )  # fmt: skip
@@ -221,16 +262,19 @@ def run_preset(name: str, args: Args, device: torch.device) -> tuple[list[str], 
             else f"missed by {t['ratio'] - goals[divisor]:.3f}"
         )  # fmt: skip
         if divisor is not None:
-            results["goals"][config.rank] = (goals[divisor], t["ratio"])
+            results["goals"][config.name] = (goals[divisor], t["ratio"])
         label = "-" if config.rank is None else (
             "r_max" if config.rank == top else f"r_max/{top // config.rank}"
         )  # fmt: skip
+        if config.policy_name != "uniform":
+            label += " of each layer's own"
         lines.append(
             f"| {config.name} | {label} | {t['median_s'] * 1e3:.1f} | {t['ratio']:.3f} | "
             f"{bt.spread(t)} | {t['ratio_other']:.3f} | {t['best_ratio']:.3f} | {goal} |"
         )
     if args.inference:
-        low = min(configs[1:], key=lambda c: abs(c.rank - top // 8))
+        uniform = [c for c in configs[1:] if c.policy_name == "uniform"]
+        low = min(uniform, key=lambda c: abs(c.rank - top // 8))
         for count in (1, 10):
             obs = {k: v[:count] for k, v in batch["obs"].items()}
             acts = {
@@ -262,8 +306,8 @@ def adam_comparison(name: str, args: Args, device: torch.device) -> list[str]:
     """Every Adam implementation for plain and for modulated (r_max/8) training, all timed
     against the plain for-loop Adam."""
     size = PRESETS[name]
-    base = make_policy(size, args.seed, device)
-    batch = make_batch(args.batch, args.seed, device)
+    base = make_policy(size, args.seed, device, args.horizon)
+    batch = make_batch(args.batch, args.seed, device, args.horizon)
     top, _ = ranks_of(base, ())
     low = max(1, top // 8)
     reference = build(base, None, "for-loop", "plain, for-loop", device)
@@ -322,33 +366,37 @@ def layer_multiply_adds(policy: DiffusionPolicy, batch: dict) -> tuple[int, int,
 def multiply_adds(name: str, args: Args, device: torch.device) -> tuple[list[str], dict]:
     """The modulated layers' multiply-adds per training step at each rank, against plain."""
     size = PRESETS[name]
-    base = make_policy(size, args.seed, device)
-    batch = make_batch(args.batch, args.seed, device)
+    base = make_policy(size, args.seed, device, args.horizon)
+    batch = make_batch(args.batch, args.seed, device, args.horizon)
     top, ranks = ranks_of(base, args.divisors)
-    goals = GOALS.get(name, {})
     lines = [
         f"### Multiply-adds of the modulated layers: {name}, U-Net {size.down_dims}, batch "
-        f"{args.batch}, r_max = {top}",
+        f"{args.batch}, horizon {args.horizon}, r_max = {top}",
         "",
-        "| rank | calls | plain GMAC | modulated GMAC | ratio | layers at >= 1/2 of their full "
-        "rank | goal for the step |",
-        "|---|---|---|---|---|---|---|",
+        "| policy | rank | calls | plain GMAC | modulated GMAC | ratio | layers at >= 1/2 of "
+        "their full rank | goal for the step |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     results: dict = {}
-    for rank in ranks:
-        policy = copy.deepcopy(base)
-        dp.modulate(policy.noise_net, rank=rank)
-        plain, modulated, calls = layer_multiply_adds(policy, batch)
-        layers = [layer for _, layer in dp.modulated_layers(policy.noise_net)]
-        high = sum(2 * int(m.rank) >= min(m.spec.matrix_shape) for m in layers)
-        divisor = top // rank if top % rank == 0 else None
-        goal = f"<= {goals[divisor]:.2f}" if divisor in goals else ""
-        results[rank] = {"plain": plain, "modulated": modulated, "calls": calls}
-        label = "r_max" if rank == top else f"r_max/{top // rank}" if divisor else str(rank)
-        lines.append(
-            f"| {label} = {rank} | {calls} | {plain / 1e9:.3f} | {modulated / 1e9:.3f} | "
-            f"{modulated / plain:.3f} | {high} of {len(layers)} | {goal} |"
-        )
+    for policy_name in args.policies:
+        for rank in ranks:
+            if policy_name != "uniform" and rank == top:
+                continue
+            policy = copy.deepcopy(base)
+            modulate_at(policy.noise_net, rank, policy_name)
+            plain, modulated, calls = layer_multiply_adds(policy, batch)
+            layers = [layer for _, layer in dp.modulated_layers(policy.noise_net)]
+            high = sum(2 * int(m.rank) >= min(m.spec.matrix_shape) for m in layers)
+            divisor = top // rank if top % rank == 0 else None
+            goals = goals_for(name, args, policy_name)
+            goal = f"<= {goals[divisor]:.2f}" if divisor in goals else ""
+            results[(policy_name, rank)] = {"plain": plain, "modulated": modulated, "calls": calls}
+            label = "r_max" if rank == top else f"r_max/{top // rank}" if divisor else str(rank)
+            lines.append(
+                f"| {policy_name} | {label} = {rank} | {calls} | {plain / 1e9:.3f} | "
+                f"{modulated / 1e9:.3f} | {modulated / plain:.3f} | {high} of {len(layers)} | "
+                f"{goal} |"
+            )
     return lines, results
 
 
@@ -357,8 +405,8 @@ def profile_tables(name: str, rank: int, args: Args, device: torch.device) -> li
     from torch.profiler import ProfilerActivity, profile
 
     size = PRESETS[name]
-    base = make_policy(size, args.seed, device)
-    batch = make_batch(args.batch, args.seed, device)
+    base = make_policy(size, args.seed, device, args.horizon)
+    batch = make_batch(args.batch, args.seed, device, args.horizon)
     lines = []
     for config in (
         build(base, None, args.adam_impl, "plain", device),
@@ -421,6 +469,11 @@ def parse(argv: list[str] | None = None) -> Args:
                         help="Adam implementation of every configuration")  # fmt: skip
     parser.add_argument("--divisors", type=int, nargs="+", default=list(Args.divisors),
                         help="ranks r_max / d to time")  # fmt: skip
+    parser.add_argument("--policies", nargs="+", default=list(Args.policies),
+                        choices=["uniform", "relative"],
+                        help="rank policies to time at each rank")  # fmt: skip
+    parser.add_argument("--horizon", type=int, default=Args.horizon,
+                        help="prediction horizon (the U-Net's sequence length)")  # fmt: skip
     parser.add_argument("--no-inference", dest="inference", action="store_false",
                         help="skip the predict_action tables")  # fmt: skip
     parser.add_argument("--adam", action="store_true",
@@ -435,7 +488,14 @@ def parse(argv: list[str] | None = None) -> Args:
     parser.add_argument("--seed", type=int, default=Args.seed)
     parser.add_argument("--device", default=Args.device)
     ns = parser.parse_args(argv)
-    return Args(**{**vars(ns), "preset": tuple(ns.preset), "divisors": tuple(ns.divisors)})
+    return Args(
+        **{
+            **vars(ns),
+            "preset": tuple(ns.preset),
+            "divisors": tuple(ns.divisors),
+            "policies": tuple(ns.policies),
+        }
+    )
 
 
 if __name__ == "__main__":

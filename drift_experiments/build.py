@@ -126,6 +126,8 @@ def dagger_config(settings: Settings, r_max: int, cos_threshold: float) -> Dagge
         decay=c.decay,
         tau=c.tau,
         full_rank_margin=c.full_rank_margin,
+        rank_policy=c.rank_policy,
+        final_share=c.final_share,
         gate=ExpertGate(cos_threshold=cos_threshold, distance_threshold=c.gate_distance),
         takeover_steps=c.takeover_steps,
         gate_reference="agent_pos" if c.gate_on == "motions" else None,

@@ -24,6 +24,7 @@ Decay = Literal["linear", "cosine", "sigmoid", "exponential", "none"]
 GateMode = Literal["thresholds", "paper"]
 GateOn = Literal["targets", "motions"]
 ImageEncoderName = Literal["cnn", "resnet18"]
+RankPolicyName = Literal["uniform", "relative", "energy"]
 
 
 def parse_rank(text: str) -> int | Fraction:
@@ -94,6 +95,12 @@ class RunConfig:
     """rate of the sigmoid and exponential decays (None for the others)"""
     full_rank_margin: int = 0
     """scheduled ranks within this many of r_max train at full rank"""
+    rank_policy: RankPolicyName = "uniform"
+    """how the scheduled rank becomes each layer's: uniform (the paper's: min(r, the layer's
+    full rank)), relative (each layer at the same fraction r / r_max of its own full rank) or
+    energy (each layer at the smallest rank keeping a share of its spectral energy)"""
+    final_share: float | None = None
+    """the energy policy's share at r_min (None: 0.9); only with --rank-policy energy"""
     gate_mode: GateMode = "thresholds"
     """thresholds (--gate-cos, --gate-distance) or paper (the cosine threshold is the mean
     cosine of consecutive demonstration actions)"""
@@ -153,6 +160,13 @@ class RunConfig:
             raise ValueError(f"RunConfig.r_min: a fraction must be in (0, 1), got {self.r_min}")
         if isinstance(self.r_min, int) and self.r_min < 1:
             raise ValueError(f"RunConfig.r_min must be >= 1, got {self.r_min!r}")
+        if self.final_share is not None and (
+            self.rank_policy != "energy" or not 0 < self.final_share < 1
+        ):
+            raise ValueError(
+                "RunConfig.final_share must be None or, with rank_policy energy, in (0, 1), "
+                f"got {self.final_share!r} (rank_policy {self.rank_policy})"
+            )
         if self.max_episode_steps is not None and self.max_episode_steps < 1:
             raise ValueError(
                 f"RunConfig.max_episode_steps must be >= 1, got {self.max_episode_steps}"

@@ -5,6 +5,7 @@ model = drift_policy.modulate(unet)            # every Conv1d becomes rank-modul
 drift_policy.max_rank(model)                   # largest per-layer full rank
 drift_policy.set_rank(model, 256, optimizer=opt)   # re-split; the optimizer follows
 plain = drift_policy.demodulate(model)         # ordinary layers, same outputs
+drift_policy.set_rank(model, drift_policy.relative_ranks(model, 1 / 8), optimizer=opt)
 
 Every function that replaces trainable tensors (``set_rank``, ``reorthonormalize``,
 ``inject_lora``, ``set_lora_rank``, ``merge_lora``) takes ``optimizer=`` (an optimizer to
@@ -52,6 +53,14 @@ from drift_policy.modulation import (
     trainable_count,
 )
 from drift_policy.optim import rebind_optimizer
+from drift_policy.rank_policies import (
+    EnergyRanks,
+    RankPolicy,
+    RelativeRanks,
+    UniformRanks,
+    energy_ranks,
+    relative_ranks,
+)
 from drift_policy.schedules import RankSchedule, RankScheduler
 
 __version__ = "0.3.0"
@@ -62,6 +71,7 @@ __all__ = [
     "CheckpointError",
     "DriftPolicyError",
     "DriftPolicyWarning",
+    "EnergyRanks",
     "ExcludePatternError",
     "InvalidRankError",
     "LoRALayer",
@@ -69,13 +79,17 @@ __all__ = [
     "OptimizerStateError",
     "PolicyInputError",
     "RankModulated",
+    "RankPolicy",
     "RankSchedule",
     "RankScheduler",
+    "RelativeRanks",
     "Replacement",
     "ScheduleError",
     "StaleWrapperError",
+    "UniformRanks",
     "UnsupportedLayerError",
     "demodulate",
+    "energy_ranks",
     "inject_lora",
     "lora_layers",
     "max_rank",
@@ -84,6 +98,7 @@ __all__ = [
     "modulated_layers",
     "ranks",
     "rebind_optimizer",
+    "relative_ranks",
     "reorthonormalize",
     "set_lora_rank",
     "set_rank",

@@ -46,7 +46,7 @@ the same order.
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import torch
@@ -171,7 +171,7 @@ def _apply(
 
 def set_rank(
     model: nn.Module,
-    rank: int,
+    rank: int | Mapping[str, int],
     optimizer: OptimizerArg = NOT_GIVEN,
     moments: MomentPolicy = "project",
     force: bool = False,
@@ -195,7 +195,7 @@ def reorthonormalize(
 
 def set_lora_rank(
     model: nn.Module,
-    rank: int,
+    rank: int | Mapping[str, int],
     optimizer: OptimizerArg = NOT_GIVEN,
     generator: torch.Generator | None = None,
     wrap_fn: WrapFn | None = None,

@@ -27,7 +27,7 @@ only layer replaced, the record's ``layer`` is the module that replaces it.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import torch
 from torch import Tensor, nn
@@ -39,6 +39,7 @@ from drift_policy.adapted.spec import LayerSpec
 from drift_policy.exceptions import InvalidRankError, NoModulatedLayerError
 from drift_policy.optim import NOT_GIVEN, OptimizerArg, check_optimizer
 from drift_policy.optim.rebind import optimizer_given, rebind_or_warn
+from drift_policy.rank_policies import resolve_ranks
 
 
 class LoRALayer(AdaptedLayer):
@@ -167,7 +168,7 @@ def _check(optimizer: OptimizerArg) -> None:
 
 def inject_lora(
     model: nn.Module,
-    rank: int,
+    rank: int | Mapping[str, int],
     alpha: float = 1.0,
     layers: Sequence[type[nn.Module]] = (nn.Conv1d,),
     exclude: Sequence[str] = (),
@@ -175,8 +176,10 @@ def inject_lora(
     generator: torch.Generator | None = None,
     optimizer: OptimizerArg = NOT_GIVEN,
 ) -> list[Replacement]:
-    """Freeze every matching layer and give it a LoRA adapter of ``min(rank, its maximum)``,
-    in place. Same selection rules as :func:`drift_policy.modulate`; outputs are unchanged.
+    """Freeze every matching layer and give it a LoRA adapter of ``min(rank, its maximum)``
+    (or, with a mapping ``{layer name: rank}``, of its own rank; every matching layer must be
+    named), in place. Same selection rules as :func:`drift_policy.modulate`; outputs are
+    unchanged.
 
     With ``optimizer``, each adapted layer's plain weight leaves it and the layer's ``up`` and
     ``down`` take its place in its param group, with fresh state (the bias stays, with its
@@ -186,21 +189,15 @@ def inject_lora(
     by ``{"up", "down"}``).
     """
     targets = select_targets(model, layers, exclude, caller="inject_lora")
-    value = check_rank(rank, "inject_lora")
-    top = max(LayerSpec.from_layer(m, n).max_rank for n, m in targets.values())
-    if value > top:
-        raise InvalidRankError(f"inject_lora: rank {value} is above the largest layer rank {top}")
+    specs = [(n, LayerSpec.from_layer(m, n)) for n, m in targets.values()]
+    wanted = resolve_ranks(specs, rank, "inject_lora")  # type: ignore[arg-type]
+    missing = [n for n, _ in specs if n not in wanted]
+    if missing:
+        raise InvalidRankError(f"inject_lora: the rank mapping names no rank for {missing[0]!r}")
     _check(optimizer)
     weights = {key: m.weight for key, (_, m) in targets.items()}
     wrapped = {
-        key: LoRALayer(
-            m,
-            min(value, LayerSpec.from_layer(m, n).max_rank),
-            alpha,
-            train_bias,
-            n,
-            generator,
-        )
+        key: LoRALayer(m, wanted[n], alpha, train_bias, n, generator)
         for key, (n, m) in targets.items()
     }
     replace_modules(model, dict(wrapped))
@@ -256,14 +253,15 @@ def merge_lora(model: nn.Module, optimizer: OptimizerArg = NOT_GIVEN) -> list[Re
 
 def set_lora_rank(
     model: nn.Module,
-    rank: int,
+    rank: int | Mapping[str, int],
     optimizer: OptimizerArg = NOT_GIVEN,
     generator: torch.Generator | None = None,
 ) -> list[Replacement]:
     """Merge the adapter of every layer whose rank ``min(rank, its maximum)`` differs from its
     current one into its base and inject a fresh one at that rank; a layer whose clipped rank
     is unchanged keeps its adapter and optimizer state, as :func:`drift_policy.set_rank`
-    re-splits only the layers whose rank changes.
+    re-splits only the layers whose rank changes. A mapping ``{layer name: rank}`` sets each
+    named layer to its own rank and leaves the others as they are.
 
     The output is unchanged (the fresh ``up`` is zero). With ``optimizer`` the new adapters
     replace the old ones in their param groups with fresh (reset) state: a fresh adapter has
@@ -272,19 +270,16 @@ def set_lora_rank(
     does. Returns the re-injected layers' :class:`~drift_policy.Replacement` records.
     """
     found = _require(model, "set_lora_rank")
-    value = check_rank(rank, "set_lora_rank")
-    top = max(layer.max_rank for _, layer in found)
-    if value > top:
-        raise InvalidRankError(f"set_lora_rank: rank {value} is above the largest layer rank {top}")
+    targets = resolve_ranks(found, rank, "set_lora_rank")
     _check(optimizer)
     changes = []
     for name, layer in found:
-        if min(value, layer.max_rank) == layer.current_rank:
+        if name not in targets or targets[name] == layer.current_rank:
             continue
         old = layer.trainable_tensors()
         old_rank = layer.current_rank
         layer.merge()
-        layer._new_adapters(min(value, layer.max_rank), generator)
+        layer._new_adapters(targets[name], generator)
         changes.append(
             Replacement(layer, name, old_rank, layer.current_rank, old, layer.trainable_tensors())
         )

@@ -29,6 +29,7 @@ from drift_policy.exceptions import ScheduleError
 from drift_policy.lora import lora_layers, set_lora_rank
 from drift_policy.modulation.modulate import max_rank, set_rank
 from drift_policy.optim import NOT_GIVEN, OptimizerArg
+from drift_policy.rank_policies import RankPolicy, UniformRanks, get_rank_policy
 
 DecayName = Literal["linear", "cosine", "sigmoid", "exponential"]
 DECAYS: tuple[str, ...] = ("linear", "cosine", "sigmoid", "exponential")
@@ -126,6 +127,11 @@ class RankScheduler:
             train_one_epoch()
             scheduler.step()       # the rank of the next epoch
 
+    ``policy`` turns each scheduled rank into the layers' ranks (:mod:`drift_policy.rank_policies`:
+    ``"uniform"``, the paper's and the default; ``"relative"``; ``"energy"`` or an
+    :class:`~drift_policy.EnergyRanks` with its final share); :attr:`rank` stays the
+    scheduled value, :func:`drift_policy.ranks` reports what each layer holds.
+
     To resume, construct it again and call ``load_state_dict`` instead of ``start()`` (the
     model's own state dict carries the layers' ranks, so nothing is re-split). ``step()`` on
     a scheduler that was neither started nor loaded raises :class:`ScheduleError`: the first
@@ -139,7 +145,9 @@ class RankScheduler:
         optimizer: OptimizerArg = NOT_GIVEN,
         method: Literal["modulation", "lora"] = "modulation",
         moments: Literal["project", "reset"] = "project",
+        policy: str | RankPolicy = "uniform",
     ) -> None:
+        self.policy = get_rank_policy(policy)
         if not isinstance(schedule, RankSchedule):
             raise ScheduleError(f"RankScheduler: schedule must be a RankSchedule, got {schedule!r}")
         if method not in ("modulation", "lora"):
@@ -170,12 +178,21 @@ class RankScheduler:
         self.started = False
 
     def _apply(self, rank: int) -> None:
+        targets: int | dict[str, int] = rank
+        if not isinstance(self.policy, UniformRanks):
+            sched = self.schedule
+            targets = self.policy.layer_ranks(self.model, rank, sched.r_max, sched.r_min)
         if self.method == "lora":
             layers = lora_layers(self.model)
-            if any(layer.current_rank != min(rank, layer.max_rank) for _, layer in layers):
-                set_lora_rank(self.model, rank, self.optimizer)
+            wanted = (
+                {n: min(rank, layer.max_rank) for n, layer in layers}
+                if isinstance(targets, int)
+                else targets
+            )
+            if any(layer.current_rank != wanted[n] for n, layer in layers):
+                set_lora_rank(self.model, targets, self.optimizer)
             return
-        set_rank(self.model, rank, optimizer=self.optimizer, moments=self.moments)
+        set_rank(self.model, targets, optimizer=self.optimizer, moments=self.moments)
 
     def start(self) -> int:
         """Set the current epoch's rank (``rank_at(0)`` for a new scheduler) on the model;
@@ -199,13 +216,20 @@ class RankScheduler:
         self.rank = rank
         return rank
 
-    def state_dict(self) -> dict[str, int]:
-        return {"epoch": self.epoch, "rank": self.rank}
+    def state_dict(self) -> dict[str, object]:
+        return {"epoch": self.epoch, "rank": self.rank, "policy": self.policy.state()}
 
-    def load_state_dict(self, state: dict[str, int]) -> None:
+    def load_state_dict(self, state: dict[str, object]) -> None:
         """Resume at ``state["epoch"]``; the model's layers are restored from its own state
-        dict, so nothing is re-split here (and ``start()`` is not needed)."""
-        epoch = int(state["epoch"])
+        dict, so nothing is re-split here (and ``start()`` is not needed). A state saved
+        under another rank policy is refused (a state without one was saved as uniform)."""
+        saved = state.get("policy", UniformRanks().state())
+        if saved != self.policy.state():
+            raise ScheduleError(
+                f"RankScheduler.load_state_dict: the state was saved with rank policy {saved}, "
+                f"this scheduler has {self.policy.state()}"
+            )
+        epoch = int(state["epoch"])  # type: ignore[call-overload]
         self.epoch = epoch
         self.rank = self.schedule.rank_at(epoch)
         self.started = True

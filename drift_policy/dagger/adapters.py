@@ -42,6 +42,7 @@ from drift_policy import (
     set_rank,
 )
 from drift_policy.dagger.algorithms import Adapter
+from drift_policy.rank_policies import RankPolicy, get_rank_policy
 
 if TYPE_CHECKING:
     from drift_policy.dagger.config import DaggerConfig
@@ -49,7 +50,8 @@ if TYPE_CHECKING:
 
 @dataclasses.dataclass(frozen=True)
 class Structure:
-    """Which adapter the adapted module holds (``lora_rank``: the rank LoRA was injected at)."""
+    """Which adapter the adapted module holds (``lora_rank``: the rank LoRA was injected at;
+    under a per-layer rank policy each layer's own rank comes from the checkpoint)."""
 
     adapter: Adapter = "none"
     lora_rank: int | None = None
@@ -75,6 +77,7 @@ class AdapterPlan:
         self.config = config
         self.full_rank = top
         self.scheduled = config.algorithm.scheduled and config.decay != "none"
+        self.policy: RankPolicy = get_rank_policy(config.rank_policy, config.final_share)
 
     def start(self) -> Structure:
         """The structure of a fresh run's module."""
@@ -102,6 +105,14 @@ class AdapterPlan:
     def rank(self, module: nn.Module) -> int:
         """The trainable rank now: the largest layer's."""
         return self.full_rank
+
+    def _terminal(self, module: nn.Module, top: int) -> int | dict[str, int]:
+        """r_min for every layer under the rank policy (the unscheduled switch)."""
+        r_max = self.config.r_max or top
+        r_min = min(self.config.r_min, r_max)
+        if self.config.rank_policy == "uniform":
+            return r_min
+        return self.policy.layer_ranks(module, r_min, r_max, r_min)
 
     def _schedule(self, top: int) -> RankSchedule:
         cfg = self.config
@@ -131,11 +142,12 @@ class Modulated(AdapterPlan):
     ) -> RankScheduler | None:
         if not self.scheduled:
             return None
-        return RankScheduler(module, self._schedule(max_rank(module)), optimizer=optimizer)
+        schedule = self._schedule(max_rank(module))
+        return RankScheduler(module, schedule, optimizer=optimizer, policy=self.policy)
 
     def to_online(self, module: nn.Module, optimizer: torch.optim.Optimizer) -> Structure | None:
         if not self.scheduled:
-            set_rank(module, self.config.r_min, optimizer=optimizer)
+            set_rank(module, self._terminal(module, max_rank(module)), optimizer=optimizer)
         return None
 
     def rank(self, module: nn.Module) -> int:
@@ -149,6 +161,10 @@ class LoRAAtSwitch(AdapterPlan):
         r_min = self.config.r_min
         # The plain weights leave the optimizer, the adapters enter it with fresh state.
         inject_lora(module, r_min, alpha=self.config.lora_alpha, optimizer=optimizer)
+        if self.config.rank_policy != "uniform":
+            # Each layer's own rank, read from the fresh adapters (whose weights are the plain
+            # ones); the checkpoint's rank buffers restore them on resuming.
+            set_lora_rank(module, self._terminal(module, self.full_rank), optimizer=optimizer)
         return Structure("lora", r_min)
 
     def rank(self, module: nn.Module) -> int:
@@ -170,11 +186,14 @@ class LoRAScheduled(LoRAAtSwitch):
         if not self.scheduled:
             return None
         top = max(layer.max_rank for _, layer in lora_layers(module))
-        return RankScheduler(module, self._schedule(top), optimizer=optimizer, method="lora")
+        schedule = self._schedule(top)
+        return RankScheduler(
+            module, schedule, optimizer=optimizer, method="lora", policy=self.policy
+        )
 
     def to_online(self, module: nn.Module, optimizer: torch.optim.Optimizer) -> Structure | None:
         if not self.scheduled:
-            set_lora_rank(module, self.config.r_min, optimizer=optimizer)
+            set_lora_rank(module, self._terminal(module, self.full_rank), optimizer=optimizer)
         return None
 
 

@@ -11,6 +11,7 @@ import torch
 from drift_policy.dagger import seeds
 from drift_policy.dagger.algorithms import Algorithm, get_algorithm
 from drift_policy.dagger.gate import ExpertGate
+from drift_policy.rank_policies import POLICY_NAMES
 from drift_policy.schedules import DECAYS
 
 
@@ -42,6 +43,8 @@ class DaggerConfig:
     decay: str = "sigmoid"  # a RankSchedule decay, or "none" (r_min at the switch)
     tau: float | None = 0.5  # the sigmoid and exponential decays' rate (others ignore it)
     full_rank_margin: int = 0
+    rank_policy: str = "uniform"  # a drift_policy.rank_policies name: uniform, relative, energy
+    final_share: float | None = None  # the energy policy's share at r_min (None: 0.9)
     lora_alpha: float = 1.0
     gate: ExpertGate = dataclasses.field(default_factory=ExpertGate)
     takeover_steps: int = 16
@@ -81,6 +84,18 @@ class DaggerConfig:
         if self.decay != "none" and self.decay not in DECAYS:
             raise ValueError(
                 f"DaggerConfig: decay must be 'none' or one of {DECAYS}, got {self.decay!r}"
+            )
+        if self.rank_policy not in POLICY_NAMES:
+            raise ValueError(
+                f"DaggerConfig: rank_policy must be one of {POLICY_NAMES}, got {self.rank_policy!r}"
+            )
+        share = self.final_share
+        if share is not None and (
+            self.rank_policy != "energy" or not (_is_number(share) and 0 < share < 1)
+        ):
+            raise ValueError(
+                "DaggerConfig: final_share must be None or, with rank_policy 'energy', a number "
+                f"in (0, 1), got {share!r} (rank_policy {self.rank_policy!r})"
             )
         tau = self.tau
         tau_ok = tau is None or (_is_number(tau) and tau > 0 and math.isfinite(tau))

@@ -20,7 +20,7 @@ tensors and never train the new ones.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 from torch import nn
 
@@ -30,6 +30,7 @@ from drift_policy.exceptions import InvalidRankError, NoModulatedLayerError
 from drift_policy.modulation.layer import PATH_CHOICES, RankModulated
 from drift_policy.optim import NOT_GIVEN, MomentPolicy, OptimizerArg, check_optimizer
 from drift_policy.optim.rebind import optimizer_given, rebind_or_warn
+from drift_policy.rank_policies import resolve_ranks
 
 
 def modulate(
@@ -120,12 +121,14 @@ def ranks(model: nn.Module) -> dict[str, tuple[int, int]]:
 
 def set_rank(
     model: nn.Module,
-    rank: int,
+    rank: int | Mapping[str, int],
     optimizer: OptimizerArg = NOT_GIVEN,
     moments: MomentPolicy = "project",
     force: bool = False,
 ) -> list[Replacement]:
-    """Set every rank-modulated layer to ``min(rank, its maximum)``, up or down.
+    """Set every rank-modulated layer to ``min(rank, its maximum)``, up or down; or, with a
+    mapping ``{layer name: rank}`` (as :mod:`drift_policy.rank_policies` computes them), each
+    named layer to its own rank, leaving the others as they are.
 
     Each layer whose rank changes is re-split from its current effective weight (``force``
     re-splits factored layers at an unchanged rank too). With ``optimizer`` the optimizer is
@@ -136,12 +139,15 @@ def set_rank(
     Returns the re-split layers' :class:`~drift_policy.Replacement` records.
     """
     found = _require_layers(model, "set_rank")
-    value = check_rank(rank, "set_rank")
-    top = max(layer.max_rank for _, layer in found)
-    if value > top:
-        raise InvalidRankError(f"set_rank: rank {value} is above the largest layer rank {top}")
+    targets = resolve_ranks(found, rank, "set_rank")
+    chosen = [(name, layer) for name, layer in found if name in targets]
+    by_layer = {id(layer): targets[name] for name, layer in chosen}
     return _resplit(
-        found, lambda layer: layer.set_rank(value, force=force), optimizer, moments, "set_rank"
+        chosen,
+        lambda layer: layer.set_rank(by_layer[id(layer)], force=force),
+        optimizer,
+        moments,
+        "set_rank",
     )
 
 

@@ -77,3 +77,58 @@ def test_each_plan_through_its_life_cycle(algo, decay, structure, first, online)
         torch.testing.assert_close(b, a, rtol=0, atol=0, msg=name)
     if algo == "drift-dagger":
         assert dp.max_rank(again.module) == 32
+
+
+def _layer_ranks(module: torch.nn.Module) -> dict[str, int]:
+    return {n: m.current_rank for n, m in module.named_modules() if hasattr(m, "current_rank")}
+
+
+@pytest.mark.parametrize("policy", ["relative", "energy"])
+@pytest.mark.parametrize(
+    ("algo", "decay"),
+    [
+        ("drift-dagger", "linear"),
+        ("drift-dagger", "none"),
+        ("drift-dagger-lora", "linear"),
+        ("drift-dagger-lora-sched", "linear"),
+    ],
+)
+def test_per_layer_rank_policies_through_each_plan(algo, decay, policy):
+    config = DaggerConfig(
+        algo=algo,
+        offline_epochs=EPOCHS,
+        r_min=R_MIN,
+        decay=decay,
+        tau=None,
+        fused_adam=False,
+        rank_policy=policy,
+        final_share=0.6 if policy == "energy" else None,
+    )
+    policy_net = _policy()
+    trainer = Trainer(config, policy_net, "noise_net", torch.device("cpu"))
+    start = trainer.plan.start()
+    trainer.start(start)
+    for _ in range(EPOCHS):
+        trainer.end_epoch()
+    changed = trainer.to_online().structure
+    module = trainer.module
+    got = _layer_ranks(module)
+    tops = {n: m.max_rank for n, m in module.named_modules() if hasattr(m, "max_rank")}
+    assert set(got) == set(tops) and len(got) > 4
+    if policy == "relative":  # each layer at R_MIN / 32 of its own full rank
+        assert got == {n: max(1, -(-top * R_MIN // 32)) for n, top in tops.items()}
+    else:  # not one rank for all, and below full rank everywhere it can be
+        assert len(set(got.values())) > 1
+        assert all(got[n] < tops[n] for n in got if tops[n] > 2)
+    # Every trainable tensor is in the optimizer; a rebuilt trainer restores the same state.
+    trainable = [p for p in policy_net.parameters() if p.requires_grad]
+    assert [id(p) for p in trainer.optimizer.param_groups[0]["params"]] == [
+        id(p) for p in trainable
+    ]
+    again = Trainer(config, _policy(), "noise_net", torch.device("cpu"))
+    again.restore(changed or start, trainer.state_dict())
+    assert _layer_ranks(again.module) == got
+    for (name, a), b in zip(
+        policy_net.state_dict().items(), again.policy.state_dict().values(), strict=True
+    ):
+        torch.testing.assert_close(b, a, rtol=0, atol=0, msg=name)

@@ -23,6 +23,8 @@ BAD = {
     "decay": ["step", None, "Sigmoid"],
     "tau": [0, -0.5, NAN, INF, "0.5"],
     "full_rank_margin": [-1, 0.5, None],
+    "rank_policy": ["Uniform", "adaptive", None],
+    "final_share": [0.9, 0.5],  # without rank_policy "energy"
     "lora_alpha": [0, -1.0, NAN, INF],
     "gate": ["0.9", None, 0.9],
     "takeover_steps": [0, -3, 2.0],
@@ -54,6 +56,8 @@ def test_a_bad_value_is_refused_naming_the_field(name, value):
         ({"r_min": 32, "r_max": 16}, "r_min=32 is above r_max=16"),
         ({"decay": "sigmoid", "tau": None}, "the sigmoid decay needs tau"),
         ({"decay": "exponential", "tau": None}, "the exponential decay needs tau"),
+        ({"rank_policy": "energy", "final_share": 1.0}, "final_share must be None or"),
+        ({"rank_policy": "energy", "final_share": True}, "final_share must be None or"),
     ],
 )
 def test_combinations_are_checked(kwargs, message):

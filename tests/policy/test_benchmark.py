@@ -67,17 +67,27 @@ def test_check_paths_compares_the_rule_with_the_fastest_path():
 
 def test_policy_step_goals_and_inference(tmp_path):
     bench = _load("policy_step")
-    res = bench.main(
-        bench.Args(preset=("unet-16",), rounds=1, divisors=(1, 8), markdown=str(tmp_path / "t"))
+    args = bench.Args(
+        preset=("unet-16",),
+        rounds=1,
+        divisors=(1, 8),
+        policies=("uniform", "relative"),
+        horizon=32,
+        markdown=str(tmp_path / "t"),
     )
+    res = bench.main(args)
     result = res["unet-16"]
     assert result["r_max"] == 64
-    assert set(result["timing"]) == {"plain", "plain (a second copy)", "r = 64", "r = 8"}
+    assert set(result["timing"]) == {
+        "plain", "plain (a second copy)", "r = 64", "r = 8", "relative 8/64"
+    }  # fmt: skip
     assert set(result["inference_1"]) == {
         "plain", "EMA of modulated r = 8", "EMA of modulated r = 64",
         "modulated policy itself, r = 8",
     }  # fmt: skip
-    assert "| r = 8 | r_max/8 |" in (tmp_path / "t").read_text()
+    text = (tmp_path / "t").read_text()
+    assert "| r = 8 | r_max/8 |" in text and "horizon 32" in text
+    assert "| relative 8/64 | r_max/8 of each layer's own |" in text
 
 
 def test_policy_step_multiply_adds_are_what_torch_counts():
@@ -126,9 +136,19 @@ def test_policy_step_multiply_adds_are_what_torch_counts():
         assert counted(policy).get_total_flops() // 2 - plain_total == modulated - plain, rank
         seen.add(modulated)
     assert len(seen) == 3  # the ranks differ in arithmetic
-    text = bench.main(bench.Args(preset=("unet-16",), divisors=(1, 8), macs=True))["text"]
-    assert "| r_max = 64 | 33 | 0.216 | 0.216 | 1.000 | 33 of 33 |" in text
-    assert "| r_max/8 = 8 | 33 | 0.216 | 0.182 | 0.844 | 14 of 33 |" in text
+    # The relative policy's counts are torch's too, and below the uniform rank's.
+    policy = copy.deepcopy(base)
+    bench.modulate_at(policy.noise_net, 8, "relative")
+    plain, relative, _ = bench.layer_multiply_adds(policy, batch)
+    assert counted(policy).get_total_flops() // 2 - plain_total == relative - plain
+    args = bench.Args(
+        preset=("unet-16",), divisors=(1, 8), macs=True, policies=("uniform", "relative")
+    )
+    text = bench.main(args)["text"]
+    assert "| uniform | r_max = 64 | 33 | 0.216 | 0.216 | 1.000 | 33 of 33 |" in text
+    assert "| uniform | r_max/8 = 8 | 33 | 0.216 | 0.182 | 0.844 | 14 of 33 |" in text
+    assert f"| relative | r_max/8 = 8 | 33 | 0.216 | {relative / 1e9:.3f} |" in text
+    assert relative < 0.182e9
 
 
 def test_set_rank_benchmark_keeps_the_energy():
