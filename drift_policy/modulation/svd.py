@@ -19,8 +19,15 @@ the exact top-r energy ``sum(sigma_i^2, i <= r)``.
   steps, the old factors with one power step kept only 0.94-0.99 of the exact top-r energy, a
   split of the trainable part alone 0.99-0.996; iterating until the energy settles keeps more
   than 0.9999. Each step costs two products with W, ``2 m n k`` multiply-adds.
-- When the subspace would be more than half of the smaller side (high ranks), or the
-  iteration does not converge, the split is exact: the eigendecomposition of the smaller Gram
+- Which route runs is decided by cost before either is tried (:func:`choose_route`, in
+  multiply-adds, the eigendecompositions counted at their measured cost): the iteration runs
+  only where the work up to its first convergence check fits in half the exact split's, and it
+  stops as soon as the energy's rate of rise says it cannot converge within that share. On
+  the flat spectrum of an initial 2048 x 10240 weight the iteration does not converge in 8
+  steps at any rank from 32 to 256 and spent 1.5-3.6 times the exact split's time before it
+  fell back; now such splits go exact at once, and at most half the exact time is risked.
+- When the subspace would be more than half of the smaller side (high ranks), the cost rule
+  says so, or the iteration does not converge, the split is exact: the eigendecomposition of the smaller Gram
   matrix (built where the decomposition reads it, in blocks of rows: about 0.56 of
   ``min(m, n)^2 max(m, n)`` multiply-adds at 2048 x 10240; the decomposition of that size is
   the dominant cost at the paper's size), in float32 for a float32 weight whose kept singular
@@ -46,6 +53,8 @@ step.
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
@@ -56,6 +65,15 @@ _SEED = 0x5EED
 #: energy; give up (and split exactly) after this many power steps.
 _TOLERANCE = 5e-5
 _MAX_STEPS = 8
+#: The route is chosen by cost before it is tried, in multiply-adds: a symmetric
+#: eigendecomposition of size k counts as this many times k^3 (measured against a float32
+#: matrix product on one thread of the AMD EPYC: float32 5.4-8.4, float64 11-16 from k = 2048
+#: down to 512).
+_EIGH_F32, _EIGH_F64 = 6.0, 13.0
+#: The subspace iteration runs only while its cost stays within this share of the exact
+#: route's; a cold start that cannot fit its first convergence check in it splits exactly at
+#: once, and an iteration that is not converging fast enough to finish within it stops early.
+_ITERATION_SHARE = 0.5
 #: The Gram route of a float32 weight decomposes the Gram matrix in float32 (half the time of
 #: float64 at 2048 x 2048) when the kept singular values stay within this factor of the
 #: largest: measured at 2048 x 10240, rank 1500, the right factors' orthonormality error was
@@ -167,15 +185,40 @@ def _subspace_size(rank: int, short: int) -> int:
     return min(short, max(2 * rank, rank + 32))
 
 
-def _iterate(weight: Tensor, start: Tensor, rank: int) -> tuple[Tensor, Tensor, Tensor] | None:
+def exact_cost(short: int, long: int, rank: int) -> float:
+    """Multiply-adds of the exact (Gram) split of a ``short x long`` matrix at ``rank``: the
+    lower Gram matrix, its float32 eigendecomposition, the long-side factor and the residual."""
+    gram = (
+        short * short * long * (_GRAM_BLOCK + short) / (2 * short)
+        if short >= 2 * _GRAM_BLOCK
+        else short * short * long
+    )
+    return gram + _EIGH_F32 * short**3 + 2 * rank * short * long
+
+
+def step_cost(short: int, long: int, k: int) -> float:
+    """Multiply-adds of one power step with ``k`` columns: two products with the weight, the
+    k x k Ritz matrix, the QR and the float64 Ritz eigendecomposition."""
+    return 2 * short * long * k + k * k * long + 2 * short * k * k + _EIGH_F64 * k**3
+
+
+def _iterate(
+    weight: Tensor, start: Tensor, rank: int, budget: float = math.inf
+) -> tuple[Tensor, Tensor, Tensor] | None:
     """Subspace iteration from ``start`` (m x k) with Rayleigh-Ritz after every step, until
     the top-``rank`` Ritz energy rises by less than ``_TOLERANCE`` (relative); None if it has
-    not converged after ``_MAX_STEPS`` power steps or the split is ill-conditioned.
+    not converged after ``_MAX_STEPS`` power steps, the split is ill-conditioned, or it would
+    overrun ``budget`` multiply-adds (the next step does not fit, or the energy's geometric
+    rate of rise says convergence needs more steps than fit).
 
     Each step costs two products with the weight (``Z = W^T Q``, then ``Q = orth(W Z)``); the
     Ritz values come from the k x k matrix ``Z^T Z`` and the triplets from ``Q`` and ``Z``."""
+    short, long = weight.shape
+    per_step = step_cost(short, long, start.shape[1])
+    spent = 0.0
     q = _orth(start)
     previous = 0.0
+    rise = math.inf
     for step in range(_MAX_STEPS + 1):
         z = weight.t() @ q  # (n, k): B = Q^T W = Z^T
         evals, evecs = _eigh_desc(z.t() @ z)
@@ -187,9 +230,19 @@ def _iterate(weight: Tensor, start: Tensor, rank: int) -> tuple[Tensor, Tensor, 
             ub = evecs[:, :rank].to(weight.dtype)
             vh = (z @ ub).t() / s.to(weight.dtype).unsqueeze(1)
             return q @ ub, s, vh
+        if step > 0:
+            new_rise = energy - previous
+            if 0 < new_rise < rise < math.inf:  # a geometric rise: the steps still needed
+                ratio = new_rise / rise
+                needed = math.log(_TOLERANCE * energy / new_rise) / math.log(ratio)
+                if spent + max(1.0, needed) * per_step > budget:
+                    return None
+            rise = new_rise
         previous = energy
-        if step < _MAX_STEPS:
-            q = _orth(weight @ z)
+        spent += per_step
+        if step == _MAX_STEPS or spent + per_step > budget:
+            return None
+        q = _orth(weight @ z)
     return None
 
 
@@ -208,6 +261,21 @@ def _finish(
     return u, s, vh, torch.addmm(weight, u * s, vh, alpha=-1.0)
 
 
+def choose_route(short: int, long: int, rank: int, warm: bool) -> str:
+    """``"iterate"`` or ``"exact"``: the rule :func:`split_dense` (``warm=False``) and
+    :func:`resplit` (``warm=True``) follow for a ``short x long`` side at ``rank``."""
+    k = _subspace_size(rank, short)
+    first_check = 2 * step_cost(short, long, k) + (0 if warm else short * long * k)
+    fits = first_check <= _ITERATION_SHARE * exact_cost(short, long, rank)
+    return "iterate" if 2 * k <= short and fits else "exact"
+
+
+def _budget(short: int, long: int, rank: int, route: str) -> float:
+    """The multiply-adds the iteration may spend: a share of the exact route's under the cost
+    rule, no limit when the iteration is forced."""
+    return math.inf if route == "iterate" else _ITERATION_SHARE * exact_cost(short, long, rank)
+
+
 def _exact(weight: Tensor, rank: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """The exact split: the Gram route, or a full SVD when that is ill-conditioned."""
     result = _top_from_gram(weight, rank) if min(weight.shape) > 1 else None
@@ -221,28 +289,45 @@ def _exact(weight: Tensor, rank: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     return u, s64.to(weight.dtype), vh, frozen
 
 
-def split_dense(matrix: Tensor, rank: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+#: ``route`` values: the cost rule's choice, or one route forced (for tests and benchmarks).
+ROUTES = ("auto", "iterate", "exact")
+
+
+def _check_route(route: str) -> None:
+    if route not in ROUTES:
+        raise ValueError(f"route must be one of {ROUTES}, got {route!r}")
+
+
+def split_dense(
+    matrix: Tensor, rank: int, route: str = "auto"
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """``(u, s, vh, frozen)`` of a dense matrix at ``rank`` (see the module doc).
 
     ``u`` (m x r), ``s`` (r), ``vh`` (r x n) and ``frozen`` (m x n) are in the working dtype,
-    with ``frozen = matrix - u diag(s) vh``.
+    with ``frozen = matrix - u diag(s) vh``. ``route="iterate"`` runs the subspace iteration
+    wherever the subspace fits (without a cost budget; the exact split if it fails),
+    ``"exact"`` the exact split.
     """
+    _check_route(route)
     work = matrix.to(working_dtype(matrix.dtype))
     wide = work.shape[0] <= work.shape[1]
     side = work if wide else work.t()  # the iteration's subspace is on the shorter side
     short, long = side.shape
     k = _subspace_size(rank, short)
-    if 2 * k <= short:  # a small subspace: the range finder, then subspace iteration
+    budget = _budget(short, long, rank, route)
+    if route == "auto":
+        route = choose_route(short, long, rank, warm=False)
+    if route == "iterate" and 2 * k <= short:
         g = torch.Generator(device=work.device).manual_seed(_SEED)
         omega = torch.randn(long, k, generator=g, device=work.device, dtype=work.dtype)
-        found = _iterate(side, side @ omega, rank)
+        found = _iterate(side, side @ omega, rank, budget - short * long * k)
         if found is not None:
             return _finish(work, _oriented(wide, found))
     return _exact(work, rank)
 
 
 def resplit(
-    u: Tensor, s: Tensor, vh: Tensor, frozen: Tensor, rank: int
+    u: Tensor, s: Tensor, vh: Tensor, frozen: Tensor, rank: int, route: str = "auto"
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """``(u, s, vh, frozen)`` at ``rank`` (below full rank, up or down) from a split at another
     (or the same) rank: subspace iteration started from the previous trainable directions
@@ -255,14 +340,17 @@ def resplit(
     side, basis, rest = (weight, u, frozen) if wide else (weight.t(), vh.t(), frozen.t())
     short, long = side.shape
     k = _subspace_size(rank, short)
-    if 2 * k <= short:
+    budget = _budget(short, long, rank, route)
+    if route == "auto":
+        route = choose_route(short, long, rank, warm=True)
+    if route == "iterate" and 2 * k <= short:
         order = torch.argsort(s, descending=True)[:k]
         parts = [basis[:, order]]
         if k > order.numel():
             g = torch.Generator(device=frozen.device).manual_seed(_SEED)
             omega = torch.randn(long, k - order.numel(), generator=g, device=u.device, dtype=dtype)
             parts.append(rest @ omega)
-        found = _iterate(side, torch.cat(parts, dim=1), rank)
+        found = _iterate(side, torch.cat(parts, dim=1), rank, budget)
         if found is not None:
             return _finish(weight, _oriented(wide, found))
     return _exact(weight, rank)

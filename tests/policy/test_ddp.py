@@ -30,12 +30,18 @@ from tests.multiprocess import run_processes
 
 BATCH = 8  # the global batch
 STEPS = 6
-VARIANTS = ("plain", "modulated", "scheduled", "plain-reset", "lora")
+VARIANTS = ("plain", "modulated", "scheduled", "plain-reset", "lora", "relative", "energy")
 FACTOR = 10  # allowed multiple of the plain network's two-process difference
 # The plain run each variant is held to: the same steps, and where LoRA gives fresh adapters
 # (fresh Adam state: its first step lr * g / (|g| + eps) amplifies the float differences of
 # near-zero gradients, measured 300x), a plain run whose Adam state is cleared there too.
-REFERENCE = {"modulated": "plain", "scheduled": "plain", "lora": "plain-reset"}
+REFERENCE = {
+    "modulated": "plain",
+    "scheduled": "plain",
+    "lora": "plain-reset",
+    "relative": "plain",
+    "energy": "plain",
+}
 DTYPE = torch.float64  # float32 makes Adam's first steps chaotic where a gradient is near 0
 
 
@@ -66,14 +72,15 @@ def _train(world: World, variant: str) -> dict:
     noise), this process's shard of each global batch; the changes of ``variant`` after
     steps 1, 3 (and, for LoRA, 4). Returns the effective weights and what DDP reduced."""
     unet = make_unet(dtype=DTYPE)
-    if variant in ("modulated", "scheduled"):
+    if variant in ("modulated", "scheduled", "relative", "energy"):
         dp.modulate(unet)
     model: torch.nn.Module = distributed.wrap(unet) if world.distributed else unet
     opt = torch.optim.Adam(unet.parameters(), lr=1e-3)
     scheduler = None
-    if variant == "scheduled":
+    if variant in ("scheduled", "energy"):
         schedule = dp.RankSchedule("linear", r_max=dp.max_rank(unet), r_min=4, total_epochs=2)
-        scheduler = dp.RankScheduler(unet, schedule, optimizer=opt)
+        policy = dp.EnergyRanks(0.6) if variant == "energy" else "uniform"
+        scheduler = dp.RankScheduler(unet, schedule, optimizer=opt, policy=policy)
         scheduler.start()
         model = distributed.rewrap(model)
     initial = {k: v.clone() for k, v in plain_copy(unet).state_dict().items()}
@@ -105,9 +112,12 @@ def _train(world: World, variant: str) -> dict:
         before = model
         if variant == "modulated" and step in (1, 3):
             model = distributed.set_rank(model, 8 if step == 1 else 4, optimizer=opt)
-        elif variant == "scheduled" and step in (1, 3):
+        elif variant in ("scheduled", "energy") and step in (1, 3):
             scheduler.step()  # type: ignore[union-attr]
             model = distributed.rewrap(model)
+        elif variant == "relative" and step in (1, 3):
+            ranks = dp.relative_ranks(unet, 1 / 4 if step == 1 else 1 / 8)
+            model = distributed.set_rank(model, ranks, optimizer=opt)
         elif variant == "lora" and step == 1:
             model = distributed.inject_lora(model, 8, optimizer=opt)
         elif variant == "lora" and step == 3:
@@ -134,6 +144,7 @@ def _train(world: World, variant: str) -> dict:
         "groups": len(opt.param_groups),
         "optimizer_size": sum(len(g["params"]) for g in opt.param_groups),
         "trainable": len(distributed.trainable_parameters(unet)),
+        "ranks": dp.ranks(unet) if dp.modulated_layers(unet) else None,
     }
 
 
@@ -194,6 +205,16 @@ def test_two_processes_match_one_through_rank_changes_and_lora(runs):
         # Optimizer continuity as in one process: the same layout.
         for key in ("groups", "optimizer_size", "trainable"):
             assert two[variant][key] == one[variant][key], (variant, key)
+
+
+def test_per_layer_ranks_agree_across_processes(runs):
+    """The relative policy and the energy policy (whose ranks come from the weights) give
+    every process, and the one-process run, the same per-layer ranks."""
+    for variant in ("relative", "energy"):
+        ranks = runs[0]["ddp"][variant]["ranks"]
+        assert ranks == runs[1]["ddp"][variant]["ranks"] == runs[0]["one"][variant]["ranks"]
+        assert len({rank for rank, _ in ranks.values()}) > 2  # per layer, not one rank
+        assert all(rank < full for rank, full in ranks.values() if full > 4)
 
 
 def test_ddp_reduces_exactly_the_trainable_parameters_after_each_change(runs):

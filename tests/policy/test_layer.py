@@ -104,13 +104,14 @@ def test_reorthonormalize_keeps_weights_and_restores_orthonormality():
     assert {id(p) for p in opt.param_groups[0]["params"]} == {id(p) for p in layer.parameters()}
 
 
+@pytest.mark.parametrize("route", ["auto", "iterate"])
 @pytest.mark.parametrize("shape", [(30, 80), (80, 30), (200, 600)])
 @pytest.mark.parametrize("rank", [3, 7, 60])
 @pytest.mark.parametrize("decay", [2.0, 8.0])
-def test_split_routes_match_a_full_svd(shape, rank, decay):
-    """Both routes of split_dense (subspace iteration for small ranks, the Gram matrix for
-    large ones) keep the top energy, give orthonormal factors and the exact residual; with
-    well-separated singular values (steep decay) they give the top triplets themselves."""
+def test_split_routes_match_a_full_svd(shape, rank, decay, route):
+    """Both routes of split_dense (subspace iteration, forced here where the subspace fits;
+    the Gram matrix) keep the top energy, give orthonormal factors and the exact residual;
+    with well-separated singular values (steep decay) they give the top triplets themselves."""
     torch.manual_seed(0)
     m, n = shape
     q1, _ = torch.linalg.qr(torch.randn(m, m, dtype=torch.float64))
@@ -119,7 +120,7 @@ def test_split_routes_match_a_full_svd(shape, rank, decay):
     sv = torch.logspace(0, -decay, k, dtype=torch.float64)
     w = (q1[:, :k] * sv) @ q2[:, :k].t()
     rank = min(rank, k - 1)
-    u, s, vh, frozen = svd.split_dense(w, rank)
+    u, s, vh, frozen = svd.split_dense(w, rank, route=route)
     kept = ((u * s) @ vh).square().sum() / sv[:rank].square().sum()
     assert 0.9999 <= float(kept) <= 1 + 1e-12
     assert torch.allclose(s, sv[:rank], rtol=1e-4)
@@ -239,10 +240,10 @@ def test_canonical_signs_make_every_route_give_the_same_factors():
     q2, _ = torch.linalg.qr(torch.randn(n, n, dtype=torch.float64))
     w = (q1 * torch.logspace(0, -6, m, dtype=torch.float64)) @ q2[:, :m].t()
     routes = {
-        "range finder": svd.split_dense(w, rank),
-        "exact": svd._exact(w, rank),
-        "from rank 40": svd.resplit(*svd.split_dense(w, 40), rank),
-        "from rank 4": svd.resplit(*svd.split_dense(w, 4), rank),
+        "range finder": svd.split_dense(w, rank, route="iterate"),
+        "exact": svd.split_dense(w, rank, route="exact"),
+        "from rank 40": svd.resplit(*svd.split_dense(w, 40), rank, route="iterate"),
+        "from rank 4": svd.resplit(*svd.split_dense(w, 4), rank, route="iterate"),
     }
     u, sigma, vh = torch.linalg.svd(w, full_matrices=False)
     exact = svd.canonical_signs(u[:, :rank], vh[:rank])
@@ -252,6 +253,34 @@ def test_canonical_signs_make_every_route_give_the_same_factors():
         assert rel_err(s, sigma[:rank]) < 1e-8, name
         assert rel_err(u, exact[0]) < 1e-3, name
         assert rel_err(vh, exact[1]) < 1e-3, name
+
+
+def test_the_route_is_chosen_by_cost():
+    """The subspace iteration only where its work up to the first convergence check fits in
+    half the exact split's: never at the paper's widest layer from rank 256 (where it used to
+    run 8 steps on a flat spectrum and then fall back), at rank 200 only from a warm start
+    (which checks after one step), and never where the subspace is over half the layer."""
+    assert svd.choose_route(2048, 10240, 256, warm=False) == "exact"
+    assert svd.choose_route(2048, 10240, 256, warm=True) == "exact"
+    assert svd.choose_route(2048, 10240, 200, warm=False) == "exact"
+    assert svd.choose_route(2048, 10240, 200, warm=True) == "iterate"
+    assert svd.choose_route(2048, 10240, 32, warm=False) == "iterate"
+    assert svd.choose_route(64, 320, 8, warm=True) == "exact"  # k = 40 of 64
+    # Costs grow with the rank, and the exact route's with the size.
+    assert svd.exact_cost(2048, 10240, 256) > svd.exact_cost(2048, 10240, 32)
+    assert svd.step_cost(2048, 10240, 512) > 4 * svd.step_cost(2048, 10240, 64)
+    with pytest.raises(ValueError, match="route must be one of"):
+        svd.split_dense(torch.randn(8, 12), 2, route="fast")
+
+
+def test_a_forced_iteration_that_cannot_converge_falls_back_exactly():
+    """On a flat spectrum (a random weight) the forced iteration does not settle in 8 steps
+    and the exact split takes over: same result as the exact route."""
+    w = torch.randn(400, 1200, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    forced = svd.split_dense(w, 20, route="iterate")
+    exact = svd.split_dense(w, 20, route="exact")
+    for a, b in zip(forced, exact, strict=True):
+        assert rel_err(a, b) < 1e-8
 
 
 def _best_rank(w, r):
