@@ -21,14 +21,14 @@ the exact top-r energy ``sum(sigma_i^2, i <= r)``.
   than 0.9999. Each step costs two products with W, ``2 m n k`` multiply-adds.
 - Which route runs is decided by cost before either is tried (:func:`choose_route`, in
   multiply-adds, the eigendecompositions counted at their measured cost): the iteration runs
-  only where the work up to its first convergence check fits in half the exact split's, and it
-  stops as soon as the energy's rate of rise says it cannot converge within that share. On
-  the flat spectrum of an initial 2048 x 10240 weight the iteration does not converge in 8
-  steps at any rank from 32 to 256 and spent 1.5-3.6 times the exact split's time before it
-  fell back; now such splits go exact at once, and at most half the exact time is risked.
+  only where the work up to its first convergence check fits in a quarter of the exact
+  split's, and it stops as soon as the energy's rate of rise says it cannot converge within
+  that share. On the flat spectrum of an initial 2048 x 10240 weight the iteration does not
+  converge in 8 steps, and used to cost 1.4-4.3 times the exact split at ranks 32 to 256
+  before falling back.
 - When the subspace would be more than half of the smaller side (high ranks), the cost rule
-  says so, or the iteration does not converge, the split is exact: the eigendecomposition of the smaller Gram
-  matrix (built where the decomposition reads it, in blocks of rows: about 0.56 of
+  says so, or the iteration does not converge, the split is exact: the eigendecomposition of
+  the smaller Gram matrix (built where the decomposition reads it, in blocks of rows: about 0.56 of
   ``min(m, n)^2 max(m, n)`` multiply-adds at 2048 x 10240; the decomposition of that size is
   the dominant cost at the paper's size), in float32 for a float32 weight whose kept singular
   values are within a factor 10 of the largest, else in float64; or a full SVD when a division
@@ -71,9 +71,11 @@ _MAX_STEPS = 8
 #: down to 512).
 _EIGH_F32, _EIGH_F64 = 6.0, 13.0
 #: The subspace iteration runs only while its cost stays within this share of the exact
-#: route's; a cold start that cannot fit its first convergence check in it splits exactly at
-#: once, and an iteration that is not converging fast enough to finish within it stops early.
-_ITERATION_SHARE = 0.5
+#: route's (it never beat the exact split in the measurements of 2026-12-24, on flat or
+#: decaying spectra, so it is allowed little): a cold start that cannot fit its first
+#: convergence check in it splits exactly at once, and an iteration that is not converging
+#: fast enough to finish within it stops early.
+_ITERATION_SHARE = 0.25
 #: The Gram route of a float32 weight decomposes the Gram matrix in float32 (half the time of
 #: float64 at 2048 x 2048) when the kept singular values stay within this factor of the
 #: largest: measured at 2048 x 10240, rank 1500, the right factors' orthonormality error was

@@ -257,14 +257,14 @@ def test_canonical_signs_make_every_route_give_the_same_factors():
 
 def test_the_route_is_chosen_by_cost():
     """The subspace iteration only where its work up to the first convergence check fits in
-    half the exact split's: never at the paper's widest layer from rank 256 (where it used to
-    run 8 steps on a flat spectrum and then fall back), at rank 200 only from a warm start
-    (which checks after one step), and never where the subspace is over half the layer."""
+    a quarter of the exact split's: never at the paper's widest layer from rank 128 (at 256 it
+    used to run 8 steps on a flat spectrum and then fall back), at small ranks from a cold
+    start and from a warm one, and never where the subspace is over half the layer."""
     assert svd.choose_route(2048, 10240, 256, warm=False) == "exact"
     assert svd.choose_route(2048, 10240, 256, warm=True) == "exact"
-    assert svd.choose_route(2048, 10240, 200, warm=False) == "exact"
-    assert svd.choose_route(2048, 10240, 200, warm=True) == "iterate"
-    assert svd.choose_route(2048, 10240, 32, warm=False) == "iterate"
+    assert svd.choose_route(2048, 10240, 128, warm=False) == "exact"
+    assert svd.choose_route(2048, 10240, 64, warm=False) == "iterate"
+    assert svd.choose_route(2048, 10240, 64, warm=True) == "iterate"
     assert svd.choose_route(64, 320, 8, warm=True) == "exact"  # k = 40 of 64
     # Costs grow with the rank, and the exact route's with the size.
     assert svd.exact_cost(2048, 10240, 256) > svd.exact_cost(2048, 10240, 32)
