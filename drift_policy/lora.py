@@ -34,9 +34,9 @@ from torch import Tensor, nn
 
 from drift_policy.adapted.functional import frozen_dense
 from drift_policy.adapted.layer import AdaptedLayer, Replacement, check_rank
-from drift_policy.adapted.select import replace_modules, select_targets
+from drift_policy.adapted.select import layers_of, replace_modules, require_layers, select_targets
 from drift_policy.adapted.spec import LayerSpec
-from drift_policy.exceptions import InvalidRankError, NoModulatedLayerError
+from drift_policy.exceptions import InvalidRankError
 from drift_policy.optim import NOT_GIVEN, OptimizerArg, check_optimizer
 from drift_policy.optim.rebind import optimizer_given, rebind_or_warn
 from drift_policy.rank_policies import resolve_ranks
@@ -157,7 +157,7 @@ class LoRALayer(AdaptedLayer):
 
 def lora_layers(model: nn.Module) -> list[tuple[str, LoRALayer]]:
     """``(name, layer)`` for every LoRA layer of ``model``."""
-    return [(n, m) for n, m in model.named_modules() if isinstance(m, LoRALayer)]
+    return layers_of(model, LoRALayer)
 
 
 def _check(optimizer: OptimizerArg) -> None:
@@ -217,10 +217,7 @@ def inject_lora(
 
 
 def _require(model: nn.Module, caller: str) -> list[tuple[str, LoRALayer]]:
-    found = lora_layers(model)
-    if not found:
-        raise NoModulatedLayerError(f"{caller}: {type(model).__name__} holds no LoRA layer")
-    return found
+    return require_layers(model, LoRALayer, caller, "LoRA layer")
 
 
 def merge_lora(model: nn.Module, optimizer: OptimizerArg = NOT_GIVEN) -> list[Replacement]:

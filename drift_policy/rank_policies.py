@@ -41,7 +41,8 @@ import torch
 from torch import Tensor, nn
 
 from drift_policy.adapted.layer import AdaptedLayer, check_rank
-from drift_policy.exceptions import InvalidRankError, NoModulatedLayerError, ScheduleError
+from drift_policy.adapted.select import layers_of, require_layers
+from drift_policy.exceptions import InvalidRankError, ScheduleError
 
 #: The names :func:`get_rank_policy` knows.
 POLICY_NAMES: tuple[str, ...] = ("uniform", "relative", "energy")
@@ -66,16 +67,11 @@ Layers = Sequence[tuple[str, Any]]
 
 def adapted_layers(model: nn.Module) -> list[tuple[str, AdaptedLayer]]:
     """``(name, layer)`` for every rank-modulated or LoRA layer of ``model``, in module order."""
-    return [(n, m) for n, m in model.named_modules() if isinstance(m, AdaptedLayer)]
+    return layers_of(model, AdaptedLayer)
 
 
 def _require(model: nn.Module, caller: str) -> list[tuple[str, AdaptedLayer]]:
-    found = adapted_layers(model)
-    if not found:
-        raise NoModulatedLayerError(
-            f"{caller}: {type(model).__name__} holds no rank-modulated or LoRA layer"
-        )
-    return found
+    return require_layers(model, AdaptedLayer, caller, "rank-modulated or LoRA layer")
 
 
 def energy_rank(matrix: Tensor, share: float) -> int:

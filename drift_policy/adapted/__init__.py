@@ -3,7 +3,7 @@ the base class of adapted layers, the record of replaced tensors, frozen-weight 
 the selection of the layers to adapt. A leaf of the package: it imports neither adapter."""
 
 from drift_policy.adapted.layer import AdaptedLayer, Replacement, check_rank
-from drift_policy.adapted.select import replace_modules, select_targets
+from drift_policy.adapted.select import layers_of, replace_modules, require_layers, select_targets
 from drift_policy.adapted.spec import SUPPORTED_TYPES, LayerSpec
 
 __all__ = [
@@ -12,6 +12,8 @@ __all__ = [
     "LayerSpec",
     "Replacement",
     "check_rank",
+    "layers_of",
     "replace_modules",
+    "require_layers",
     "select_targets",
 ]

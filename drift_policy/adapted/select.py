@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import fnmatch
 from collections.abc import Iterable, Sequence
+from typing import TypeVar
 
 from torch import nn
 
@@ -16,6 +17,22 @@ from drift_policy.exceptions import (
     NoModulatedLayerError,
     UnsupportedLayerError,
 )
+
+L = TypeVar("L", bound=AdaptedLayer)
+
+
+def layers_of(model: nn.Module, kind: type[L]) -> list[tuple[str, L]]:
+    """``(name, layer)`` for every layer of ``kind`` in ``model``, in module order."""
+    return [(n, m) for n, m in model.named_modules() if isinstance(m, kind)]
+
+
+def require_layers(model: nn.Module, kind: type[L], caller: str, what: str) -> list[tuple[str, L]]:
+    """:func:`layers_of`, or NoModulatedLayerError when there is none (``what``: how the
+    message names the missing layers)."""
+    found = layers_of(model, kind)
+    if not found:
+        raise NoModulatedLayerError(f"{caller}: {type(model).__name__} holds no {what}")
+    return found
 
 
 def _validate_layer_types(layers: object, caller: str) -> tuple[type[nn.Module], ...]:

@@ -25,8 +25,8 @@ from collections.abc import Callable, Mapping, Sequence
 from torch import nn
 
 from drift_policy.adapted.layer import Replacement, check_rank
-from drift_policy.adapted.select import replace_modules, select_targets
-from drift_policy.exceptions import InvalidRankError, NoModulatedLayerError
+from drift_policy.adapted.select import layers_of, replace_modules, require_layers, select_targets
+from drift_policy.exceptions import InvalidRankError
 from drift_policy.modulation.layer import PATH_CHOICES, RankModulated
 from drift_policy.optim import NOT_GIVEN, MomentPolicy, OptimizerArg, check_optimizer
 from drift_policy.optim.rebind import optimizer_given, rebind_or_warn
@@ -72,16 +72,11 @@ def modulate(
 
 def modulated_layers(model: nn.Module) -> list[tuple[str, RankModulated]]:
     """``(name, layer)`` for every rank-modulated layer, in module order."""
-    return [(n, m) for n, m in model.named_modules() if isinstance(m, RankModulated)]
+    return layers_of(model, RankModulated)
 
 
 def _require_layers(model: nn.Module, caller: str) -> list[tuple[str, RankModulated]]:
-    found = modulated_layers(model)
-    if not found:
-        raise NoModulatedLayerError(
-            f"{caller}: {type(model).__name__} holds no rank-modulated layer; call modulate first"
-        )
-    return found
+    return require_layers(model, RankModulated, caller, "rank-modulated layer; call modulate first")
 
 
 def _resplit(
