@@ -53,7 +53,7 @@ CONFIGS = {
     "pixels 96x96": {"obs_type": "pixels_agent_pos", "width": 96, "height": 96},
     "pixels 640x480": {"obs_type": "pixels_agent_pos", "width": 640, "height": 480},
 }
-GOALS = {"state": 500.0, "pixels 96x96": 200.0}  # steps per second (issue 2)
+GOALS = {"state": 500.0, "pixels 96x96": 200.0}  # the targets, in steps per second
 
 
 BACKENDS = ("mink", "placo")

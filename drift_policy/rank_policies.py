@@ -118,10 +118,11 @@ def relative_ranks(model: nn.Module, fraction: float) -> dict[str, int]:
 def energy_ranks(model: nn.Module, share: float) -> dict[str, int]:
     """``{name: energy_rank(effective weight, share)}`` for every adapted layer."""
     value = _check_share(share, "energy_ranks")
-    return {
-        n: energy_rank(m.effective_weight().reshape(m.matrix_shape), value)
-        for n, m in _require(model, "energy_ranks")
-    }
+    layers = _require(model, "energy_ranks")
+    with torch.no_grad():  # the composed weights need no autograd graph
+        return {
+            n: energy_rank(m.effective_weight().reshape(m.matrix_shape), value) for n, m in layers
+        }
 
 
 class RankPolicy(abc.ABC):
