@@ -115,8 +115,16 @@ def set_rng_state(
         g.set_state(state["generators"][name])
 
 
+#: Settings added to :class:`~drift_policy.dagger.DaggerConfig` after checkpoints were first
+#: written, each with the value that keeps the earlier code's behaviour: a checkpoint that does
+#: not record one was written with that value.
+ADDED_SETTINGS: dict[str, Any] = {"rank_policy": "uniform", "final_share": None}
+
+
 def check_config(saved: dict[str, Any], config: dict[str, Any], run_dir: Path) -> None:
-    """A checkpoint resumes only the run it was written by: the same settings."""
+    """A checkpoint resumes only the run it was written by: the same settings (a setting it
+    does not record because it is newer counts as its :data:`ADDED_SETTINGS` value)."""
+    saved = {**{k: v for k, v in ADDED_SETTINGS.items() if k not in saved}, **saved}
     if saved == config:
         return
     changed = sorted(k for k in {*saved, *config} if saved.get(k) != config.get(k))

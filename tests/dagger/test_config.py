@@ -89,3 +89,20 @@ def test_good_values_are_kept():
         "eps": 1e-8,
     }
     assert DaggerConfig(decay="none", tau=None).decay == "none"
+
+
+def test_a_checkpoint_resumes_only_its_own_settings(tmp_path):
+    from drift_policy.dagger import resume
+
+    config = DaggerConfig(algo="drift-dagger", r_min=8).to_dict()
+    resume.check_config(dict(config), config, tmp_path)
+    with pytest.raises(ValueError, match=r"changed: \['lr'\]"):
+        resume.check_config({**config, "lr": 1e-3}, config, tmp_path)
+    # A checkpoint written before the rank policies existed ran the uniform rank.
+    older = {k: v for k, v in config.items() if k not in ("rank_policy", "final_share")}
+    resume.check_config(older, config, tmp_path)
+    relative = DaggerConfig(algo="drift-dagger", r_min=8, rank_policy="relative").to_dict()
+    with pytest.raises(ValueError, match=r"changed: \['rank_policy'\]"):
+        resume.check_config(older, relative, tmp_path)
+    with pytest.raises(ValueError, match="other settings"):
+        resume.check_config({k: v for k, v in config.items() if k != "lr"}, config, tmp_path)
