@@ -178,18 +178,11 @@ class RankScheduler:
         self.started = False
 
     def _apply(self, rank: int) -> None:
-        targets: int | dict[str, int] = rank
-        if not isinstance(self.policy, UniformRanks):
-            sched = self.schedule
-            targets = self.policy.layer_ranks(self.model, rank, sched.r_max, sched.r_min)
+        sched = self.schedule
+        targets = self.policy.layer_ranks(self.model, rank, sched.r_max, sched.r_min)
         if self.method == "lora":
             layers = lora_layers(self.model)
-            wanted = (
-                {n: min(rank, layer.max_rank) for n, layer in layers}
-                if isinstance(targets, int)
-                else targets
-            )
-            if any(layer.current_rank != wanted[n] for n, layer in layers):
+            if any(layer.current_rank != targets[n] for n, layer in layers):
                 set_lora_rank(self.model, targets, self.optimizer)
             return
         set_rank(self.model, targets, optimizer=self.optimizer, moments=self.moments)

@@ -106,12 +106,10 @@ class AdapterPlan:
         """The trainable rank now: the largest layer's."""
         return self.full_rank
 
-    def _terminal(self, module: nn.Module, top: int) -> int | dict[str, int]:
-        """r_min for every layer under the rank policy (the unscheduled switch)."""
+    def _terminal(self, module: nn.Module, top: int) -> dict[str, int]:
+        """Each layer's rank at r_min under the rank policy (the unscheduled switch)."""
         r_max = self.config.r_max or top
         r_min = min(self.config.r_min, r_max)
-        if self.config.rank_policy == "uniform":
-            return r_min
         return self.policy.layer_ranks(module, r_min, r_max, r_min)
 
     def _schedule(self, top: int) -> RankSchedule:
@@ -161,10 +159,9 @@ class LoRAAtSwitch(AdapterPlan):
         r_min = self.config.r_min
         # The plain weights leave the optimizer, the adapters enter it with fresh state.
         inject_lora(module, r_min, alpha=self.config.lora_alpha, optimizer=optimizer)
-        if self.config.rank_policy != "uniform":
-            # Each layer's own rank, read from the fresh adapters (whose weights are the plain
-            # ones); the checkpoint's rank buffers restore them on resuming.
-            set_lora_rank(module, self._terminal(module, self.full_rank), optimizer=optimizer)
+        # Each layer's own rank, read from the fresh adapters (whose weights are the plain ones;
+        # under the uniform policy nothing changes); the checkpoint's rank buffers restore them.
+        set_lora_rank(module, self._terminal(module, self.full_rank), optimizer=optimizer)
         return Structure("lora", r_min)
 
     def rank(self, module: nn.Module) -> int:
