@@ -36,6 +36,19 @@ def _flat(document: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
+def read_experiment(run_dir: Path) -> dict[str, Any]:
+    """The experiment ``RUN/settings.json`` records, with the settings added since it was
+    written at the value the run ran with (:data:`drift_policy.dagger.resume.ADDED_SETTINGS`:
+    a run from before the rank policies ran the uniform rank)."""
+    from drift_policy.dagger.resume import ADDED_SETTINGS
+
+    experiment = dict(json.loads((run_dir / SETTINGS).read_text())["experiment"])
+    config = experiment.get("settings")
+    if isinstance(config, dict):
+        experiment["settings"] = {**ADDED_SETTINGS, **config}
+    return experiment
+
+
 def experiment_changes(saved: dict[str, Any], now: dict[str, Any]) -> dict[str, tuple[Any, Any]]:
     """``{setting: (saved, now)}`` for every setting that differs, nested ones dotted."""
     a, b = _flat(saved), _flat(now)
@@ -48,7 +61,7 @@ def check_same_experiment(run_dir: Path, experiment: dict[str, Any]) -> None:
     path = run_dir / SETTINGS
     if not (path.exists() and (run_dir / CHECKPOINT).exists()):
         return
-    changed = experiment_changes(json.loads(path.read_text())["experiment"], experiment)
+    changed = experiment_changes(read_experiment(run_dir), experiment)
     if changed:
         raise OtherExperimentError(
             f"{run_dir} holds a run of another experiment; (saved, now): {changed}.\n"

@@ -47,7 +47,7 @@ from drift_experiments import build, expert, paper
 from drift_experiments.demos import cached_demonstrations
 from drift_experiments.presets import PRESETS, RunConfig, parse_rank, preset_for, resolve_rank
 from drift_experiments.provenance import provenance, relative_to_repository
-from drift_experiments.run_folder import SETTINGS
+from drift_experiments.run_folder import SETTINGS, read_experiment
 from drift_experiments.settings import PresetName, Settings, Split, Task, parse_settings
 
 TableName = Literal["decay", "rmin", "benchmark", "mbt", "microwave-rmin"]
@@ -108,10 +108,9 @@ class PlannedRun:
     def is_same_experiment(self) -> bool:
         """The folder holds no run, or a run of this experiment (the device aside: a table
         may be rendered on another machine than the one that ran it)."""
-        path = self.folder / SETTINGS
-        if not path.is_file():
+        if not (self.folder / SETTINGS).is_file():
             return True
-        saved = dict(json.loads(path.read_text())["experiment"])
+        saved = read_experiment(self.folder)
         return {**saved, "device": None} == {**self.experiment, "device": None}
 
     def is_done(self) -> bool:

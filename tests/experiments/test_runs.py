@@ -339,3 +339,23 @@ def test_a_checkpoint_holding_other_objects_is_refused_unloaded(out, tmp_path):
     with pytest.raises(CheckpointError, match=r"checkpoint\.pt is not a checkpoint this package"):
         run(smoke(out, run_dir))
     assert not marker.exists()
+
+
+def test_a_folder_recorded_before_the_rank_policies_is_the_same_experiment(tmp_path):
+    # settings.json of a run from before the rank policies holds neither rank_policy nor
+    # final_share; it ran the uniform rank, so its folder resumes and renders as this run's.
+    from drift_experiments.run_folder import OtherExperimentError, check_same_experiment
+
+    settings = Settings(algo="drift-dagger", preset="smoke", config=PRESETS["smoke"])
+    experiment = settings.experiment()
+    older = dict(experiment["settings"])
+    del older["rank_policy"], older["final_share"]
+    (tmp_path / "checkpoint.pt").write_bytes(b"")
+    document = {"experiment": {**experiment, "settings": older}}
+    (tmp_path / "settings.json").write_text(json.dumps(document))
+    check_same_experiment(tmp_path, experiment)
+    # Another policy than the uniform one it ran is another experiment.
+    relative = dataclasses.replace(PRESETS["smoke"], rank_policy="relative")
+    other = dataclasses.replace(settings, config=relative).experiment()
+    with pytest.raises(OtherExperimentError, match=r"settings.rank_policy.*'uniform', 'relative'"):
+        check_same_experiment(tmp_path, other)

@@ -19,6 +19,7 @@ from drift_envs.data import EpisodeDataset
 from drift_experiments import build, paper, sweep
 from drift_experiments.settings import parse_settings
 from drift_policy.dagger import MetricsLog, read_metrics, seeds
+from drift_policy.dagger.resume import ADDED_SETTINGS
 
 REPOSITORY = Path(__file__).resolve().parents[2]
 
@@ -234,7 +235,11 @@ def test_report_only_renders_the_decay_table_from_a_fake_tree(tmp_path, capsys):
     ]:
         run = runs[key, seed]
         figures = {"off": off, "on": on, "all": overall, "epoch1": epoch1}
-        _fake_run(run.folder, run.experiment, sr, successes, durations, **figures)
+        experiment = run.experiment
+        if (key, seed) == ("hg", 1):  # recorded before the rank policies: the same experiment
+            older = {k: v for k, v in experiment["settings"].items() if k not in ADDED_SETTINGS}
+            experiment = {**experiment, "settings": older}
+        _fake_run(run.folder, experiment, sr, successes, durations, **figures)
     # Cosine: s0 started but did not finish; s1's folder holds another experiment (an older
     # preset): neither is averaged in.
     cosine = runs["cosine", 0].folder
