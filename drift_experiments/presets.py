@@ -88,9 +88,10 @@ class RunConfig:
     """terminal rank: an int, or a fraction of r_max such as 1/8"""
     online_epochs: float = 1.0
     """passes over the whole dataset after each rollout"""
-    decay: Decay = "sigmoid"
-    """the rank schedule's decay function; none: no schedule (r_min set once, at the switch
-    to online)"""
+    decay: Decay | None = None
+    """the rank schedule's decay function; none: no schedule (full rank offline, r_min set
+    once, at the switch to online); unset: the algorithm's default (drift-dagger: none;
+    drift-dagger-lora-sched: sigmoid, the paper's)"""
     tau: float | None = 0.5
     """rate of the sigmoid and exponential decays (None for the others)"""
     full_rank_margin: int = 0
@@ -235,6 +236,7 @@ _PAPER = RunConfig(
     batch_size=256,
     lr=1e-4,
     r_min=256,
+    decay="sigmoid",  # the paper's D(RR), for every algorithm (not drift-dagger's default)
     gate_mode="paper",
     gate_distance=0.3,
     takeover_steps=32,

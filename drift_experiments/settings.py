@@ -112,11 +112,13 @@ class Settings:
         return preset_for(self.preset, self.task)
 
     def variant_name(self) -> str:
-        """The algorithm and every setting that differs from the preset's (the observations
-        are in the group folder's name)."""
-        preset, parts = self.preset_config, [self.algo]
+        """The algorithm and every setting that differs from the preset's, an unset decay
+        counted as the algorithm's default (the observations are in the group folder's
+        name)."""
+        preset = _resolved(self.preset_config, self.algo)
+        config, parts = self.resolved_config, [self.algo]
         for field in dataclasses.fields(RunConfig):
-            value = getattr(self.config, field.name)
+            value = getattr(config, field.name)
             if field.name != "obs" and value != getattr(preset, field.name):
                 parts.append(f"{field.name}={_token(value)}")
         if self.eval_split != "test":
@@ -143,8 +145,23 @@ class Settings:
             "device": self.device,
             "eval_split": self.eval_split,
             "demos_path": self.demos_path,
-            "settings": as_json(self.config),
+            "settings": as_json(self.resolved_config),
         }
+
+    @property
+    def resolved_config(self) -> RunConfig:
+        """The configuration with an unset decay replaced by the algorithm's default (what
+        settings.json records and the run reads)."""
+        return _resolved(self.config, self.algo)
+
+
+def _resolved(config: RunConfig, algo: str) -> RunConfig:
+    if config.decay is not None:
+        return config
+    from drift_policy.dagger.algorithms import get_algorithm  # torch: not for --help
+
+    decay = get_algorithm(algo).default_decay
+    return dataclasses.replace(config, decay=decay)  # type: ignore[arg-type]
 
 
 def _token(value: Any) -> str:

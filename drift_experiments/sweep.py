@@ -355,6 +355,15 @@ def _observations(p: RunConfig) -> str:
     return f"the arm camera's {size} image{crops} and agent_pos through {encoder}"
 
 
+def _decay(p: RunConfig) -> str:
+    tau = f" tau {p.tau}" if p.tau is not None else ""
+    if p.decay is None:  # each algorithm's default
+        return (
+            f"D(RR) no decay (full rank offline), D(LR) sigmoid decay{tau}, unless a row names one"
+        )
+    return f"{p.decay} decay{tau if p.decay in ('sigmoid', 'exponential') else ''}"
+
+
 def our_setup(preset_name: str, task: str) -> str:
     p = preset_for(preset_name, task)
     r_max = _r_max(preset_name, task)
@@ -363,8 +372,7 @@ def our_setup(preset_name: str, task: str) -> str:
     return (
         f"{p.demos} demonstrations, {p.offline_epochs} bootstrapping epochs, "
         f"{p.online_iterations} online iterations x {p.online_epochs:g} passes, U-Net "
-        f"{p.down_dims} (r_max {r_max}), r_min {shown}, {p.decay} decay"
-        f"{f' tau {p.tau}' if p.decay in ('sigmoid', 'exponential') else ''}, batch "
+        f"{p.down_dims} (r_max {r_max}), r_min {shown}, {_decay(p)}, batch "
         f"{p.batch_size}, lr {p.lr:g}, {p.eval_episodes} evaluation episodes, {_observations(p)}"
     )
 

@@ -40,7 +40,10 @@ class DaggerConfig:
     online_epochs: float = 1.0  # passes over the whole dataset after each rollout
     r_min: int = 256
     r_max: int | None = None  # None: the adapted module's largest layer rank
-    decay: str = "sigmoid"  # a RankSchedule decay, or "none" (r_min at the switch)
+    # A RankSchedule decay, "none" (full rank offline, r_min at the switch), or None: the
+    # algorithm's default (drift-dagger: "none"; the others: the paper's "sigmoid"). The
+    # config holds the resolved name.
+    decay: str | None = None
     tau: float | None = 0.5  # the sigmoid and exponential decays' rate (others ignore it)
     full_rank_margin: int = 0
     rank_policy: str = "uniform"  # a drift_policy.rank_policies name: uniform, relative, energy
@@ -59,7 +62,9 @@ class DaggerConfig:
     fused_adam: bool = True
 
     def __post_init__(self) -> None:
-        get_algorithm(self.algo)
+        algorithm = get_algorithm(self.algo)
+        if self.decay is None:
+            object.__setattr__(self, "decay", algorithm.default_decay)
         for name in ("offline_epochs", "batch_size", "r_min", "takeover_steps", "eval_episodes"):
             self._require(
                 name, _is_int(getattr(self, name)) and getattr(self, name) >= 1, "an int >= 1"

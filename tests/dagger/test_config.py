@@ -20,7 +20,7 @@ BAD = {
     "online_epochs": [0, -1.0, NAN, INF],
     "r_min": [0, 1.5, True, None],
     "r_max": [0, 2.5, True],
-    "decay": ["step", None, "Sigmoid"],
+    "decay": ["step", 3, "Sigmoid"],
     "tau": [0, -0.5, NAN, INF, "0.5"],
     "full_rank_margin": [-1, 0.5, None],
     "rank_policy": ["Uniform", "adaptive", None],
@@ -106,3 +106,13 @@ def test_a_checkpoint_resumes_only_its_own_settings(tmp_path):
         resume.check_config(older, relative, tmp_path)
     with pytest.raises(ValueError, match="other settings"):
         resume.check_config({k: v for k, v in config.items() if k != "lr"}, config, tmp_path)
+
+
+def test_an_unset_decay_is_the_algorithms_default():
+    # drift-dagger bootstraps at full rank and trains at r_min online; D(LR) keeps the
+    # paper's sigmoid schedule; a decay given is kept.
+    assert DaggerConfig().decay == "none"
+    assert DaggerConfig(algo="drift-dagger-lora-sched").decay == "sigmoid"
+    assert DaggerConfig(algo="hg-dagger").decay == "sigmoid"
+    assert DaggerConfig(decay="sigmoid").decay == "sigmoid"
+    assert DaggerConfig(decay="linear", tau=None).decay == "linear"

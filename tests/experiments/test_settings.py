@@ -49,8 +49,16 @@ def test_flags_reach_the_config_and_the_run_name():
         "gate_on=motions-takeover_steps=24-eval_episodes=6-eval_split=validation"
     )
     # A flag that repeats the preset's value changes nothing; two decays never share a folder.
-    same = parse_settings(["--preset=cpu", "--decay=sigmoid", "--r-min=16"])
+    # drift-dagger's default decay is none (full rank offline, r_min at the switch).
+    same = parse_settings(["--preset=cpu", "--decay=none", "--r-min=16"])
     assert same.run_folder() == parse_settings(["--preset=cpu"]).run_folder()
+    assert same.experiment() == parse_settings(["--preset=cpu"]).experiment()
+    paper_rr = parse_settings(["--preset=cpu", "--decay=sigmoid"]).run_folder()
+    assert paper_rr.name == "drift-dagger-decay=sigmoid-s0"
+    # The others record the paper's sigmoid, as every run before that default did.
+    lr = parse_settings(["--algo=drift-dagger-lora-sched", "--decay=sigmoid"])
+    assert lr.run_folder().name == "drift-dagger-lora-sched-s0"
+    assert lr.experiment()["settings"]["decay"] == "sigmoid"
     decays = ["linear", "cosine", "sigmoid", "exponential", "none"]
     assert len({parse_settings([f"--decay={d}"]).run_folder() for d in decays}) == 5
     # --decay none is "no schedule", not "not set"; None turns the distance test off.
@@ -118,6 +126,9 @@ def test_presets_are_checked_when_defined():
 def test_show_config_prints_the_resolved_configuration(preset, r_max, r_min):
     shown = show_config(parse_settings([f"--preset={preset}", "--show-config", "--seed=2"]))
     config = settings.as_json(PRESETS[preset])
+    # drift-dagger's own decay (none: full rank offline), where the preset names none.
+    config["decay"] = config["decay"] or "none"
+    assert (config["decay"] == "sigmoid") == (preset == "paper")
     assert shown["experiment"]["settings"] == config and shown["experiment"]["seed"] == 2
     assert shown["r_max"] == r_max and shown["dagger_config"]["r_min"] == r_min
     loop = shown["dagger_config"]

@@ -66,13 +66,18 @@ def test_every_row_reaches_the_config_and_only_shared_runs_share_a_folder():
     # Two decays never share a folder; the same variant from two tables does.
     decay_folders = {intent("decay", k)[4] for k in tables["decay"].row_keys()}
     assert len(decay_folders) == 7
-    assert intent("decay", "sig-0.5")[4] == intent("benchmark", "d-rr")[4] == "drift-dagger-s0"
-    # r_min as fractions of r_max: 128/32 .. 128/4; r_max/8 is the preset's own 16, so that row
-    # is the default D(RR) run.
+    # The paper's D(RR) (sigmoid, tau 0.5) is not drift-dagger's default (no decay).
+    assert intent("decay", "sig-0.5")[4] == "drift-dagger-decay=sigmoid-s0"
+    assert intent("benchmark", "d-rr")[1:3] == ("none", 0.5)
+    assert intent("benchmark", "d-rr")[4] == "drift-dagger-s0"
+    # r_min as fractions of r_max: 128/32 .. 128/4, each with the paper's schedule; r_max/8 is
+    # the preset's own 16, so that row is the decay table's Sig. 0.5 run.
     assert [intent("rmin", k)[3] for k in ("r1of32", "r1of16", "r1of8", "r1of4")] == [4, 8, 16, 32]
-    assert intent("rmin", "r1of8")[4] == "drift-dagger-s0"
-    assert intent("rmin", "r1of32")[4] == "drift-dagger-r_min=1of32-s0"
-    assert intent("microwave-rmin", "r1of4", "microwave")[4] == "drift-dagger-r_min=1of4-s0"
+    assert intent("rmin", "r1of8")[4] == "drift-dagger-decay=sigmoid-s0"
+    assert intent("rmin", "r1of32")[4] == "drift-dagger-r_min=1of32-decay=sigmoid-s0"
+    assert intent("microwave-rmin", "r1of4", "microwave")[4] == (
+        "drift-dagger-r_min=1of4-decay=sigmoid-s0"
+    )
     assert set(planned["benchmark"]) == {"pick_place", "microwave"}
     rmin_labels = [r.row.label for (r,) in planned["rmin"]["pick_place"]]
     assert rmin_labels[0] == "r_max/32 = 4 (paper 64)"
@@ -88,8 +93,8 @@ def test_cpu_large_scales_the_fractions():
     assert [row[0].row.label.split(" (")[0] for row in rows][:4] == [
         "r_max/32 = 16", "r_max/16 = 32", "r_max/8 = 64", "r_max/4 = 128",
     ]  # fmt: skip
-    assert names[2] == ["drift-dagger-s0", "drift-dagger-s1"]
-    assert names[0][1] == "drift-dagger-r_min=1of32-s1"
+    assert names[2] == ["drift-dagger-decay=sigmoid-s0", "drift-dagger-decay=sigmoid-s1"]
+    assert names[0][1] == "drift-dagger-r_min=1of32-decay=sigmoid-s1"
 
 
 def test_the_setup_line_describes_each_presets_observations_and_task_sizes():
