@@ -155,13 +155,19 @@ class Settings:
         return _resolved(self.config, self.algo)
 
 
+# Each algorithm's decay where none is given: drift_policy.dagger's Algorithm.default_decay,
+# written here because parsing a command line does not import torch (a test checks they agree).
+DEFAULT_DECAY: dict[str, str] = {"drift-dagger": "none"}  # the others: "sigmoid"
+
+
+def default_decay(algo: str) -> str:
+    return DEFAULT_DECAY.get(algo, "sigmoid")
+
+
 def _resolved(config: RunConfig, algo: str) -> RunConfig:
     if config.decay is not None:
         return config
-    from drift_policy.dagger.algorithms import get_algorithm  # torch: not for --help
-
-    decay = get_algorithm(algo).default_decay
-    return dataclasses.replace(config, decay=decay)  # type: ignore[arg-type]
+    return dataclasses.replace(config, decay=default_decay(algo))  # type: ignore[arg-type]
 
 
 def _token(value: Any) -> str:

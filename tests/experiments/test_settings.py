@@ -151,6 +151,8 @@ def test_show_config_from_the_command_line_prints_json():
 
 def test_the_written_choices_match_the_libraries():
     assert set(typing.get_args(settings.Algo)) == set(ALGORITHMS)
+    for name, algorithm in ALGORITHMS.items():
+        assert settings.default_decay(name) == algorithm.default_decay, name
     assert set(typing.get_args(settings.Task)) == set(drift_envs.TASKS)
     assert list(typing.get_args(settings.PresetName)) == list(PRESETS)
     for name in typing.get_args(presets.Obs):
