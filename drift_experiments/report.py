@@ -317,16 +317,30 @@ def _final_outcomes(run_dir: Path) -> dict[int, bool]:
     return dict(zip(last["eval_seeds"], last["eval_successes"], strict=True))
 
 
+def _run_folders(group: str | Path, variant: str) -> dict[str, Path]:
+    """Seed -> run folder of ``variant`` in ``group``: one folder, or several joined by
+    ``+`` (``NEW+OLD``), where a run in an earlier folder is taken before one of the same
+    name in a later folder."""
+    found: dict[str, Path] = {}
+    for folder in reversed([Path(part) for part in str(group).split("+")]):
+        if not folder.is_dir():
+            raise FileNotFoundError(f"run group folder {str(folder)!r} does not exist")
+        for run in folder.glob(f"{variant}-s*"):
+            if (run / "metrics.jsonl").exists():
+                found[run.name.rsplit("-s", 1)[1]] = run
+    return found
+
+
 def paired_outcomes(group: str | Path, a: str, b: str) -> PairedOutcomes:
     """Variants ``a`` and ``b`` of a run group (folders ``A-sSEED``, ``B-sSEED``), paired by
     training seed and evaluation seed; seeds only one variant has are left out, and a pair
-    of runs evaluated on different seeds is an error."""
-    group = Path(group)
+    of runs evaluated on different seeds is an error. ``group`` may join folders with ``+``
+    (``NEW+OLD``: a rerun of some seeds beside the runs it did not repeat); of two runs of
+    the same name, the earlier folder's is used."""
+    runs_a, runs_b = _run_folders(group, a), _run_folders(group, b)
     total = PairedOutcomes(0, 0, 0, 0, 0)
-    for run_a in sorted(group.glob(f"{a}-s*")):
-        run_b = group / f"{b}-s{run_a.name.rsplit('-s', 1)[1]}"
-        if not ((run_a / "metrics.jsonl").exists() and (run_b / "metrics.jsonl").exists()):
-            continue
+    for seed in sorted(runs_a.keys() & runs_b.keys(), key=int):
+        run_a, run_b = runs_a[seed], runs_b[seed]
         x, y = _final_outcomes(run_a), _final_outcomes(run_b)
         if x.keys() != y.keys():
             raise ValueError(f"{run_a} and {run_b} were evaluated on different seeds")

@@ -5,7 +5,9 @@ pooled, with the exact McNemar test on the pairs where they differ.
         results/2026-12-15-to-20/microwave-state-cpu --a hg-dagger --b drift-dagger
 
 Each group folder holds runs ``VARIANT-sSEED``; the runs' final evaluations are read from their
-``metrics.jsonl``. :func:`drift_experiments.report.paired_outcomes` is the code.
+``metrics.jsonl``. A group may join folders with ``+`` (``NEW+OLD``), for a rerun of some runs
+beside the runs it did not repeat: a run is taken from the first folder that has it.
+:func:`drift_experiments.report.paired_outcomes` is the code.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ class Args:
     """The run groups and the two variants to compare."""
 
     groups: Annotated[tuple[str, ...], tyro.conf.Positional]
-    """run group folders (each holding VARIANT-sSEED run folders)"""
+    """run group folders (each holding VARIANT-sSEED run folders; NEW+OLD joins two)"""
     a: str = "hg-dagger"
     """the first variant (its folder name without the seed)"""
     b: str = "drift-dagger"

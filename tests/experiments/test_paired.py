@@ -39,6 +39,23 @@ def test_pairs_are_counted_by_training_and_evaluation_seed(tmp_path):
         paired_outcomes(tmp_path, "hg-dagger", "drift-dagger")
 
 
+def test_a_group_joined_from_a_rerun_and_the_runs_it_did_not_repeat(tmp_path):
+    T, F = True, False
+    new, old = tmp_path / "new", tmp_path / "old"
+    _run(old / "hg-dagger-s0", [F, F, F])  # replaced by the rerun's s0
+    _run(old / "hg-dagger-s1", [T, T, F])
+    _run(old / "drift-dagger-s1", [F, F, F])  # replaced by the rerun's s1
+    _run(new / "hg-dagger-s0", [T, T, T])
+    _run(new / "drift-dagger-s0", [T, F, T])
+    _run(new / "drift-dagger-s1", [T, T, T])
+    found = paired_outcomes(f"{new}+{old}", "hg-dagger", "drift-dagger")
+    # s0: new HG TTT against new D TFT; s1: old HG TTF against new D TTT
+    assert found == PairedOutcomes(pairs=6, a_successes=5, b_successes=5, only_a=1, only_b=1)
+    assert paired_outcomes(new, "hg-dagger", "drift-dagger").pairs == 3  # s0 only
+    with pytest.raises(FileNotFoundError, match="missing"):
+        paired_outcomes(f"{new}+{tmp_path / 'missing'}", "hg-dagger", "drift-dagger")
+
+
 def test_the_exact_mcnemar_test():
     assert PairedOutcomes(10, 5, 5, 0, 0).p_value == 1.0  # no discordant pair
     assert PairedOutcomes(25, 20, 5, 20, 5).p_value == pytest.approx(
