@@ -12,14 +12,24 @@ PYTEST_ARGS ?=
 VISION_VENV ?= .venv-vision
 VISION_TORCH_SPEC ?= torch==2.14.1 torchvision==0.29.1
 VISION_EXTRAS ?= policy,vision,dev
+# A third for the tests marked `lerobot`: LeRobot 0.6 needs Python >= 3.12 and torch < 2.12
+# (PyPI's 2.11 pair, a CUDA build, runs on the CPU). Built where a Python 3.12 is found
+# (under pyenv, or on PATH: the first that runs); elsewhere `make test` says so and runs
+# without them.
+LEROBOT_PYTHON ?= $(shell for p in $$HOME/.pyenv/versions/3.12*/bin/python3.12 $$(command -v python3.12); do "$$p" -c "import sys; assert sys.version_info[:2] == (3, 12)" 2>/dev/null && { echo "$$p"; break; }; done)
+LEROBOT_VENV ?= .venv-lerobot
+LEROBOT_TORCH_SPEC ?= torch==2.11.0 torchvision==0.26.0
+LEROBOT_EXTRAS ?= data,policy,lerobot,dev
 
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 VISION_BIN := $(VISION_VENV)/bin
 VISION_STAMP := $(VISION_VENV)/.installed
+LEROBOT_BIN := $(LEROBOT_VENV)/bin
+LEROBOT_STAMP := $(LEROBOT_VENV)/.installed
 DOCS_STAMP := $(VENV)/.docs-installed
 
-.PHONY: venv venv-vision test test-fast test-vision lint format docs demo expert-demo bench \
+.PHONY: venv venv-vision venv-lerobot test test-fast test-vision test-lerobot lint format docs demo expert-demo bench \
 	bench-rank clean
 
 $(STAMP): pyproject.toml Makefile
@@ -36,19 +46,36 @@ $(VISION_STAMP): pyproject.toml Makefile
 	$(VISION_BIN)/python -m pip install -q -e ".[$(VISION_EXTRAS)]"
 	touch $(VISION_STAMP)
 
+$(LEROBOT_STAMP): pyproject.toml Makefile integrations/lerobot_env_drift_mvs/pyproject.toml
+	@test -n "$(LEROBOT_PYTHON)" || { echo "LeRobot needs Python 3.12: none found (set LEROBOT_PYTHON=...)"; exit 1; }
+	$(LEROBOT_PYTHON) -m venv $(LEROBOT_VENV)
+	$(LEROBOT_BIN)/python -m pip install -q --upgrade pip
+	$(LEROBOT_BIN)/python -m pip install -q $(LEROBOT_TORCH_SPEC)
+	$(LEROBOT_BIN)/python -m pip install -q -e ".[$(LEROBOT_EXTRAS)]" -e integrations/lerobot_env_drift_mvs
+	touch $(LEROBOT_STAMP)
+
 venv: $(STAMP)
 
 venv-vision: $(VISION_STAMP)
 
+venv-lerobot: $(LEROBOT_STAMP)
+
 ## The whole test suite, slow tests included (what CI runs): everything but the tests marked
 ## `vision` in .venv, then those in .venv-vision (where a missing torchvision fails them).
 test: $(STAMP) $(VISION_STAMP)
-	$(BIN)/python -m pytest -n 2 -m "not vision" $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -n 2 -m "not vision and not lerobot" $(PYTEST_ARGS)
 	DRIFT_REQUIRE_VISION=1 $(VISION_BIN)/python -m pytest -n 2 -m vision $(PYTEST_ARGS)
+	@if [ -n "$(LEROBOT_PYTHON)" ]; then $(MAKE) --no-print-directory test-lerobot; \
+	else echo "No Python 3.12 found: the LeRobot tests did not run (install Python 3.12, then make test-lerobot)"; fi
 
 ## Only the tests marked `vision`, in .venv-vision.
 test-vision: $(VISION_STAMP)
 	DRIFT_REQUIRE_VISION=1 $(VISION_BIN)/python -m pytest -n 2 -m vision $(PYTEST_ARGS)
+
+## Only the tests marked `lerobot` (and the LeRobot page's code), in .venv-lerobot.
+test-lerobot: $(LEROBOT_STAMP)
+	DRIFT_REQUIRE_LEROBOT=1 $(LEROBOT_BIN)/python -m pytest -n 2 -m lerobot $(PYTEST_ARGS)
+	DRIFT_REQUIRE_LEROBOT=1 $(LEROBOT_BIN)/python -m pytest -n 2 tests/test_docs.py -k lerobot.md $(PYTEST_ARGS)
 
 ## Everything but the slow tests.
 test-fast: $(STAMP)

@@ -29,6 +29,7 @@ nav:
   - Results: results.md
   - Performance: performance.md
   - Multi-GPU: multi-gpu.md
+  - LeRobot: lerobot.md
   - Reproducing the paper: reproducing.md
   - Changelog: changelog.md
   - API reference:

@@ -207,6 +207,27 @@ def test_every_results_table_is_its_results_file():
 DOTTED = re.compile(r"`((?:dp|drift_envs|drift_policy|drift_experiments)(?:\.\w+)+)")
 
 
+def _defines(module: str, names: list[str]) -> bool | None:
+    """A module that needs an extra not installed here (LeRobot): whether its source defines
+    the first name at top level (its attributes' attributes are not checked); None where
+    ``module`` is not such a module (a package above it is what fails to import)."""
+    import ast
+
+    try:
+        spec = importlib.util.find_spec(module)
+    except ImportError:
+        return None
+    if spec is None or spec.origin is None:
+        return False
+    tree = ast.parse(Path(spec.origin).read_text())
+    defined = {
+        target.id if isinstance(target, ast.Name) else getattr(target, "name", None)
+        for node in tree.body
+        for target in (node.targets if isinstance(node, ast.Assign) else [node])
+    }
+    return not names or names[0] in defined
+
+
 def _resolves(path: str) -> bool:
     parts = path.replace("dp.", "drift_policy.", 1).split(".")
     for cut in range(len(parts), 0, -1):
@@ -214,6 +235,11 @@ def _resolves(path: str) -> bool:
             obj = importlib.import_module(".".join(parts[:cut]))
         except ModuleNotFoundError:
             continue
+        except ImportError:  # the module exists, its optional dependency does not
+            found = _defines(".".join(parts[:cut]), parts[cut:])
+            if found is None:
+                continue
+            return found
         for attribute in parts[cut:]:
             if not hasattr(obj, attribute):
                 return False

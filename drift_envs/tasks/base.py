@@ -39,6 +39,8 @@ class Task(abc.ABC):
     ik_excluded_bodies: tuple[str, ...] = ()
     #: Length of :meth:`environment_state`.
     environment_state_size: int = 0
+    #: The goal in words, for datasets and language-conditioned policies (LeRobot's "task").
+    instruction: str = ""
 
     @property
     def posture(self) -> np.ndarray:

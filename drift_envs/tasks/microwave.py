@@ -36,6 +36,7 @@ class MicrowaveTask(Task):
 
     rails = RailPlacement(rail_height=COUNTER_HEIGHT)
     scene_xml = "microwave.xml"
+    instruction = "open the microwave oven's door by its handle"
     ik_excluded_bodies = ("oven",)  # the oven and its door: the IK does not know them
     environment_state_size = 10
 

@@ -35,6 +35,7 @@ class PickPlaceTask(Task):
     """The cube, the target, their sampling and the success test."""
 
     scene_xml = "pick_place.xml"
+    instruction = "pick up the green cube and put it on the red target"
     ik_excluded_bodies = ("cube", "target")
     environment_state_size = 16
 
