@@ -334,10 +334,14 @@ def _run_folders(group: str | Path, variant: str) -> dict[str, Path]:
 def paired_outcomes(group: str | Path, a: str, b: str) -> PairedOutcomes:
     """Variants ``a`` and ``b`` of a run group (folders ``A-sSEED``, ``B-sSEED``), paired by
     training seed and evaluation seed; seeds only one variant has are left out, and a pair
-    of runs evaluated on different seeds is an error. ``group`` may join folders with ``+``
-    (``NEW+OLD``: a rerun of some seeds beside the runs it did not repeat); of two runs of
-    the same name, the earlier folder's is used."""
-    runs_a, runs_b = _run_folders(group, a), _run_folders(group, b)
+    of runs evaluated on different seeds is an error.
+
+    ``group`` may join folders with ``+`` (``NEW+OLD``: of two runs of the same name, the
+    earlier folder's is used), and may give each variant its own folders, ``A_FOLDERS:
+    B_FOLDERS``: a rerun of ``b`` in NEW beside the ``a`` runs it repeated there and the older
+    ones it did not is ``NEW+OLD:NEW`` (so no older ``b`` run is mixed in)."""
+    folders_a, _, folders_b = str(group).partition(":")
+    runs_a, runs_b = _run_folders(folders_a, a), _run_folders(folders_b or folders_a, b)
     total = PairedOutcomes(0, 0, 0, 0, 0)
     for seed in sorted(runs_a.keys() & runs_b.keys(), key=int):
         run_a, run_b = runs_a[seed], runs_b[seed]

@@ -5,8 +5,10 @@ pooled, with the exact McNemar test on the pairs where they differ.
         results/2026-12-15-to-20/microwave-state-cpu --a hg-dagger --b drift-dagger
 
 Each group folder holds runs ``VARIANT-sSEED``; the runs' final evaluations are read from their
-``metrics.jsonl``. A group may join folders with ``+`` (``NEW+OLD``), for a rerun of some runs
-beside the runs it did not repeat: a run is taken from the first folder that has it.
+``metrics.jsonl``. A group may join folders with ``+`` (``NEW+OLD``: a run is taken from the
+first folder that has it) and give each variant its own, ``A_FOLDERS:B_FOLDERS``: a rerun of
+``--b`` in NEW, beside the ``--a`` runs it repeated there and the older ones it did not, is
+``NEW+OLD:NEW``.
 :func:`drift_experiments.report.paired_outcomes` is the code.
 """
 
@@ -25,7 +27,8 @@ class Args:
     """The run groups and the two variants to compare."""
 
     groups: Annotated[tuple[str, ...], tyro.conf.Positional]
-    """run group folders (each holding VARIANT-sSEED run folders; NEW+OLD joins two)"""
+    """run group folders (each holding VARIANT-sSEED run folders; NEW+OLD joins two,
+    A_FOLDERS:B_FOLDERS gives each variant its own)"""
     a: str = "hg-dagger"
     """the first variant (its folder name without the seed)"""
     b: str = "drift-dagger"

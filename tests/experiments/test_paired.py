@@ -52,6 +52,13 @@ def test_a_group_joined_from_a_rerun_and_the_runs_it_did_not_repeat(tmp_path):
     # s0: new HG TTT against new D TFT; s1: old HG TTF against new D TTT
     assert found == PairedOutcomes(pairs=6, a_successes=5, b_successes=5, only_a=1, only_b=1)
     assert paired_outcomes(new, "hg-dagger", "drift-dagger").pairs == 3  # s0 only
+    # each variant its own folders: HG from both, drift-dagger from the rerun only
+    _run(old / "drift-dagger-s2", [F, F, F])  # an older drift-dagger: must not be paired
+    _run(old / "hg-dagger-s2", [T, T, T])
+    joined = f"{new}+{old}"
+    assert paired_outcomes(joined, "hg-dagger", "drift-dagger").pairs == 9  # s2 from old
+    found = paired_outcomes(f"{joined}:{new}", "hg-dagger", "drift-dagger")
+    assert found == PairedOutcomes(pairs=6, a_successes=5, b_successes=5, only_a=1, only_b=1)
     with pytest.raises(FileNotFoundError, match="missing"):
         paired_outcomes(f"{new}+{tmp_path / 'missing'}", "hg-dagger", "drift-dagger")
 
