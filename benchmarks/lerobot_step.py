@@ -42,7 +42,9 @@ import bench_timing as bt
 GOAL = 0.75  # at r_max / 8 with the best rank policy (horizon 64, (128, 256, 512), batch 32)
 
 
-def make_policy(down_dims: tuple[int, ...], horizon: int) -> DiffusionPolicy:
+def make_policy(down_dims: tuple[int, ...], horizon: int, seed: int = 0) -> DiffusionPolicy:
+    """LeRobot's DiffusionPolicy on our state observations (agent_pos, environment_state),
+    without any download (the tests build theirs here too)."""
     config = DiffusionConfig(
         input_features={
             "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(10,)),
@@ -57,7 +59,7 @@ def make_policy(down_dims: tuple[int, ...], horizon: int) -> DiffusionPolicy:
         device="cpu",
         push_to_hub=False,
     )
-    torch.manual_seed(0)
+    torch.manual_seed(seed)
     return DiffusionPolicy(config)
 
 

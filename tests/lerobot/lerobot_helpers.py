@@ -24,29 +24,25 @@ def require_lerobot() -> None:
 
 
 def state_policy(down_dims=(64, 128, 256), horizon=16, seed=0):
-    """LeRobot's DiffusionPolicy on our state observations (agent_pos, environment_state),
-    without any download."""
-    import torch
-    from lerobot.configs import FeatureType, PolicyFeature
-    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
-    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+    """LeRobot's DiffusionPolicy on our state observations, without any download (built as
+    benchmarks/lerobot_step.py builds it)."""
+    return load_benchmark().make_policy(tuple(down_dims), horizon, seed)
 
-    torch.manual_seed(seed)
-    config = DiffusionConfig(
-        input_features={
-            "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(10,)),
-            "observation.environment_state": PolicyFeature(type=FeatureType.ENV, shape=(16,)),
-        },
-        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(10,))},
-        down_dims=down_dims,
-        horizon=horizon,
-        n_action_steps=horizon // 2,
-        drop_n_last_frames=horizon // 2 - 1,
-        pretrained_backbone_weights=None,
-        device="cpu",
-        push_to_hub=False,
-    )
-    return DiffusionPolicy(config)
+
+def load_benchmark():
+    """``benchmarks/lerobot_step.py`` as a module (its folder on the path, for bench_timing)."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    folder = Path(__file__).resolve().parents[2] / "benchmarks"
+    if str(folder) not in sys.path:
+        sys.path.insert(0, str(folder))
+    spec = importlib.util.spec_from_file_location("lerobot_step", folder / "lerobot_step.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def random_batch(policy, batch=4, seed=0):

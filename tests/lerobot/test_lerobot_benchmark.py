@@ -7,7 +7,7 @@ import re
 
 import pytest
 
-from tests.lerobot.lerobot_helpers import require_lerobot
+from tests.lerobot.lerobot_helpers import load_benchmark, require_lerobot
 
 require_lerobot()
 
@@ -15,16 +15,7 @@ pytestmark = pytest.mark.lerobot
 
 
 def test_the_benchmark_times_plain_and_both_rank_policies(tmp_path):
-    import importlib.util
-    import sys
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[2] / "benchmarks" / "lerobot_step.py"
-    sys.path.insert(0, str(path.parent))
-    spec = importlib.util.spec_from_file_location("lerobot_step", path)
-    assert spec is not None and spec.loader is not None
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = load_benchmark()
     report = bench.main(
         ["--down-dims", "16", "32", "64", "--horizon", "16", "--batch", "4", "--rounds", "1",
          "--divisors", "2", "--markdown", str(tmp_path / "report.md")]
