@@ -75,9 +75,12 @@ def _env_facts(env_id: str, env_kwargs: dict[str, Any]) -> dict[str, Any]:
         env.close()
 
 
-def lerobot_features(dataset: EpisodeDataset, use_videos: bool = True) -> dict[str, dict]:
-    """The LeRobot feature specification of ``dataset``'s steps (see the module table)."""
-    facts = _env_facts(dataset.env_id, dataset.env_kwargs)
+def lerobot_features(
+    dataset: EpisodeDataset, use_videos: bool = True, facts: dict[str, Any] | None = None
+) -> dict[str, dict]:
+    """The LeRobot feature specification of ``dataset``'s steps (see the module table);
+    ``facts``: what ``_env_facts`` read of its environment, where the caller has it."""
+    facts = _env_facts(dataset.env_id, dataset.env_kwargs) if facts is None else facts
     schema = dataset.schema
     if "actions" not in schema:
         raise InvalidArgumentError(f"dataset {dataset.path} holds no episode to export")
@@ -145,7 +148,7 @@ def export_lerobot(
         raise InvalidArgumentError(f"root {str(root)!r} exists; LeRobot writes a new folder")
     dataset = source if isinstance(source, EpisodeDataset) else EpisodeDataset.open(source)
     facts = _env_facts(dataset.env_id, dataset.env_kwargs)
-    features = lerobot_features(dataset, use_videos=use_videos)
+    features = lerobot_features(dataset, use_videos=use_videos, facts=facts)
     observed = [name for name in features if name.startswith("observation.")]
     out = LeRobotDataset.create(
         repo_id=repo_id,
