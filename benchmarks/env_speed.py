@@ -216,7 +216,8 @@ def breakdown(actions: list[np.ndarray], steps: int, backend: str) -> None:
 
 
 def render_costs() -> None:
-    """The viewpoint render alone, at both sizes."""
+    """The viewpoint render alone, and the segmentation pass of the visibility counts (part
+    of every pixel step's info), at both sizes."""
     for size in ((96, 96), (640, 480)):
         pix = PickPlaceEnv(width=size[0], height=size[1])
         pix.reset(seed=0)
@@ -226,6 +227,12 @@ def render_costs() -> None:
             pix.render_viewpoint()
         ms = 1e3 * (time.perf_counter() - start) / 50
         print(f"  render {size[0]}x{size[1]} viewpoint: {ms:.3f} ms")
+        pix.visible_pixels()
+        start = time.perf_counter()
+        for _ in range(50):
+            pix.visible_pixels()
+        ms = 1e3 * (time.perf_counter() - start) / 50
+        print(f"  visibility counts {size[0]}x{size[1]} (segmentation pass): {ms:.3f} ms")
         pix.close()
 
 

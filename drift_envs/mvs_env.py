@@ -33,6 +33,7 @@ from drift_envs.rendering import (
 from drift_envs.rotations import GRIPPER_DOWN, relative_euler
 from drift_envs.spaces import AGENT_POS, ActionLayout
 from drift_envs.tasks.base import Task
+from drift_envs.visibility import VISIBILITY_KEYS, VisibilityCounter
 
 OBS_TYPES = ("pixels_agent_pos", "pixels", "state")
 REWARD_TYPES = ("sparse", "dense")
@@ -74,6 +75,7 @@ class MVSEnv(gym.Env[dict, np.ndarray]):
         reward_type: str = "sparse",
         ik_backend: str = "mink",
         look_at_offset: Sequence[float] = (0.0, 0.0, 0.0),
+        visibility: bool | None = None,
     ):
         if not isinstance(task, Task):
             raise InvalidArgumentError(f"task must be a drift_envs Task, got {type(task).__name__}")
@@ -91,6 +93,13 @@ class MVSEnv(gym.Env[dict, np.ndarray]):
         self.reward_type = check_choice("reward_type", reward_type, REWARD_TYPES)
         self.ik_backend_name = check_choice("ik_backend", ik_backend, IK_BACKENDS)
         self.look_at_offset = np.asarray(look_at_offset, dtype=float)
+        if visibility is not None and not isinstance(visibility, bool):
+            raise InvalidArgumentError(
+                f"visibility must be True, False or None (on with pixel observations), "
+                f"got {visibility!r}"
+            )
+        #: Whether info carries ``object_pixels`` and ``target_pixels``.
+        self.visibility = self.obs_type != "state" if visibility is None else visibility
 
         self._build_models()
         # Heights are bounded relative to the rails' base (a counter task raises them).
@@ -111,6 +120,18 @@ class MVSEnv(gym.Env[dict, np.ndarray]):
         # that renders: an env built in a parent and used in a forked worker (Gymnasium's
         # async vector env) must not inherit a context.
         self._views: dict[tuple[str, int, int], CameraView] = {}
+        self._visibility: VisibilityCounter | None = None
+        if self.visibility:
+            groups = {key: getattr(task, attr) for key, attr in VISIBILITY_KEYS.items()}
+            for key, attr in VISIBILITY_KEYS.items():
+                if not groups[key]:
+                    raise InvalidArgumentError(
+                        f"visibility=True needs {type(task).__name__}.{attr} (the geoms "
+                        f"counted in info[{key!r}]), which is empty"
+                    )
+            self._visibility = VisibilityCounter(
+                self.model, scene.CAMERA_NAME, self.width, self.height, groups
+            )
 
         self._warnings = np.zeros(mujoco.mjtWarning.mjNWARNING.value, dtype=np.int64)
         self._broken: str | None = None
@@ -234,7 +255,7 @@ class MVSEnv(gym.Env[dict, np.ndarray]):
         self._warnings[:] = d.warning.number
         self._broken = None
         self._check_simulation()
-        return self._observation(), {"is_success": self.task.is_success(m, d)}
+        return self._observation(), self._info(self.task.is_success(m, d))
 
     def step(self, action: np.ndarray) -> tuple[dict, float, bool, bool, dict]:
         if self._broken is not None:
@@ -255,7 +276,7 @@ class MVSEnv(gym.Env[dict, np.ndarray]):
             reward = float(self.task.dense_reward(m, d))
         else:
             reward = 0.0
-        return self._observation(), reward, success, False, {"is_success": success}
+        return self._observation(), reward, success, False, self._info(success)
 
     def render(self) -> np.ndarray | None:
         """The fixed third-person ``overview`` camera at render_width x render_height."""
@@ -293,6 +314,23 @@ class MVSEnv(gym.Env[dict, np.ndarray]):
             ),
         }
 
+    def visible_pixels(self) -> dict[str, int]:
+        """``object_pixels`` and ``target_pixels`` of the current state: how many pixels of
+        the ``viewpoint`` image (at the observation's size, occlusion counted) show the
+        task's object and its target. Needs ``visibility`` on."""
+        if self._visibility is None:
+            raise InvalidArgumentError(
+                "visible_pixels() needs the env made with visibility=True (the default with "
+                "pixel observations)"
+            )
+        return self._visibility.count(self.data)
+
+    def _info(self, success: bool) -> dict[str, Any]:
+        info: dict[str, Any] = {"is_success": success}
+        if self._visibility is not None:
+            info.update(self._visibility.count(self.data))
+        return info
+
     def _agent_pos(self) -> np.ndarray:
         return self.agent_pos_layout.to_normalised(self.agent_pos_physical()).astype(np.float32)
 
@@ -300,12 +338,14 @@ class MVSEnv(gym.Env[dict, np.ndarray]):
         # Renderers hold OpenGL contexts, which do not pickle; a copy makes its own on first use.
         state = self.__dict__.copy()
         state["_views"] = {}
-        return state
+        return state  # the visibility counter drops its renderer when pickled
 
     def close(self) -> None:
         for view in self._views.values():
             view.close()
         self._views.clear()
+        if self._visibility is not None:
+            self._visibility.close()
 
     # --------------------------------------------------------------------------- inside
 

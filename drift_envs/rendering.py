@@ -56,3 +56,27 @@ class CameraView:
 
     def close(self) -> None:
         self._renderer.close()
+
+
+class SegmentationView:
+    """Renders ``camera``'s segmentation pass at ``width`` x ``height``: per pixel, the id of
+    the geom it shows, or -1 (background, or a site, a tendon or another non-geom element).
+
+    Only what the camera sees counts: a geom hidden behind another is absent. The pass uses
+    the same geom groups as the colour image, so the counts match what a policy sees."""
+
+    def __init__(self, model: mujoco.MjModel, camera: str, width: int, height: int):
+        check_can_render(mujoco)
+        self._renderer = mujoco.Renderer(model, height=height, width=width)
+        self._renderer.enable_segmentation_rendering()
+        self._camera = model.camera(camera).id
+
+    def geom_ids(self, data: mujoco.MjData) -> np.ndarray:
+        """int32 (height, width): the geom id seen at each pixel, -1 where no geom is."""
+        self._renderer.update_scene(data, camera=self._camera)
+        segmentation = self._renderer.render()
+        is_geom = segmentation[:, :, 1] == int(mujoco.mjtObj.mjOBJ_GEOM)
+        return np.where(is_geom, segmentation[:, :, 0], -1)
+
+    def close(self) -> None:
+        self._renderer.close()

@@ -41,6 +41,11 @@ class Task(abc.ABC):
     environment_state_size: int = 0
     #: The goal in words, for datasets and language-conditioned policies (LeRobot's "task").
     instruction: str = ""
+    #: Geoms of the object to grasp, counted in ``info["object_pixels"]``.
+    object_geoms: tuple[str, ...] = ()
+    #: Geoms of the place the object must reach or the part that must move, counted in
+    #: ``info["target_pixels"]``.
+    target_geoms: tuple[str, ...] = ()
 
     @property
     def posture(self) -> np.ndarray:

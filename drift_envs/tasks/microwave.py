@@ -38,6 +38,8 @@ class MicrowaveTask(Task):
     scene_xml = "microwave.xml"
     instruction = "open the microwave oven's door by its handle"
     ik_excluded_bodies = ("oven",)  # the oven and its door: the IK does not know them
+    object_geoms = ("handle",)
+    target_geoms = ("door_panel", "door_window")  # the door, which must open
     environment_state_size = 10
 
     def start_targets(self) -> IKTargets:
@@ -171,11 +173,18 @@ class MicrowaveEnv(MVSEnv):
     A MuJoCo warning raises :class:`drift_envs.errors.SimulationUnstableError` (never a silent
     reset).
 
+    ## Information
+
+    As ``PickPlaceEnv``'s: ``is_success`` (the door open by 0.5 rad), and with pixel
+    observations (or ``visibility=True``) ``object_pixels``, the pixels of the ``viewpoint``
+    image that show the handle, and ``target_pixels``, those that show the door (its panel
+    and window: the part that must move).
+
     ## Arguments
 
     The keywords of ``PickPlaceEnv``: ``obs_type``, ``action_space``, ``width``, ``height``,
     ``render_mode``, ``render_width``, ``render_height``, ``render_quality``, ``reward_type``,
-    ``ik_backend``, ``look_at_offset``.
+    ``ik_backend``, ``look_at_offset``, ``visibility``.
 
     ## Version History
 
@@ -186,6 +195,8 @@ class MicrowaveEnv(MVSEnv):
       from new ones. The ``overview`` camera moved with pick and place's (raised by the
       counter's 1.6 m). Unknown keywords raise :class:`drift_envs.errors.UnknownKeywordError`
       (a ``TypeError``, as before).
+    * v0 in drift-mvs 0.4.0: ``info`` carries ``object_pixels`` and ``target_pixels`` (keyword
+      ``visibility``); observations, rewards and dynamics are unchanged.
     """
 
     def __init__(self, **kwargs: Any):

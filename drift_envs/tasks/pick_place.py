@@ -37,6 +37,8 @@ class PickPlaceTask(Task):
     scene_xml = "pick_place.xml"
     instruction = "pick up the green cube and put it on the red target"
     ik_excluded_bodies = ("cube", "target")
+    object_geoms = ("cube",)
+    target_geoms = ("target",)
     environment_state_size = 16
 
     def start_targets(self) -> IKTargets:
@@ -204,10 +206,27 @@ class PickPlaceEnv(MVSEnv):
 
     Terminated on success: the cube centre within 0.05 m of the target point (0.45, 0.10,
     0.025). Truncated after 500 steps (10 s) by the ``TimeLimit`` that ``gym.make`` adds.
-    ``info["is_success"]`` reports success at every step. A MuJoCo warning (diverging
-    simulation, full contact buffer, ...) raises
+    ``info["is_success"]`` reports success at every step (see "Information"). A MuJoCo
+    warning (diverging simulation, full contact buffer, ...) raises
     :class:`drift_envs.errors.SimulationUnstableError`; the env then refuses to step until
     ``reset`` and never resets on its own.
+
+    ## Information
+
+    ``info`` on reset and on every step:
+
+    | Key           | Meaning                                                            |
+    |---------------|--------------------------------------------------------------------|
+    | is_success    | the cube is on the target (the episode-end test)                    |
+    | object_pixels | pixels of the ``viewpoint`` image that show the cube               |
+    | target_pixels | pixels of the ``viewpoint`` image that show the target             |
+
+    The pixel counts come from a segmentation pass of the arm camera at the observation's
+    image size (``width`` x ``height``): what the hand or an arm hides does not count. They
+    are there with pixel observations, and with ``obs_type="state"`` when the env is made
+    with ``visibility=True`` (a state env renders nothing unless asked, and needs no OpenGL);
+    ``visibility=False`` leaves them out. The pass costs about as much as the colour image
+    (``benchmarks/env_speed.py``).
 
     ## Arguments
 
@@ -222,6 +241,7 @@ class PickPlaceEnv(MVSEnv):
     | reward_type      | "sparse"             | "sparse" or "dense"                             |
     | ik_backend       | "mink"               | "mink" or "placo" (needs the extra ``placo``)   |
     | look_at_offset   | (0, 0, 0)            | look-at point in the TCP frame (m)              |
+    | visibility       | None                 | pixel counts in info (None: with pixel obs)     |
 
     ## Version History
 
@@ -232,6 +252,8 @@ class PickPlaceEnv(MVSEnv):
       from new ones. The ``overview`` camera is closer (at (0.40, -1.05, 0.95), fovy 45; was
       (0.45, -1.35, 1.0), fovy 50). Unknown keywords raise
       :class:`drift_envs.errors.UnknownKeywordError` (a ``TypeError``, as before).
+    * v0 in drift-mvs 0.4.0: ``info`` carries ``object_pixels`` and ``target_pixels`` (keyword
+      ``visibility``); observations, rewards and dynamics are unchanged.
     """
 
     def __init__(self, **kwargs: Any):

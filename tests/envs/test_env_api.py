@@ -56,7 +56,8 @@ def test_observation_layout():
     assert obs["pixels"]["viewpoint"].shape == (60, 80, 3)
     assert obs["pixels"]["viewpoint"].dtype == np.uint8
     assert obs["agent_pos"].shape == (10,) and obs["agent_pos"].dtype == np.float32
-    assert info == {"is_success": False}
+    assert set(info) == {"is_success", "object_pixels", "target_pixels"}
+    assert info["is_success"] is False
     env.close()
     state = gym.make("DriftMVS-PickPlace-v0", obs_type="state")
     obs, _ = state.reset(seed=0)
