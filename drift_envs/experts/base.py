@@ -81,8 +81,10 @@ class ScriptedExpert(abc.ABC):
     :meth:`_turn`).
     """
 
-    #: Where the camera goes (world frame, m), at :data:`SPEED`.
+    #: Where the camera goes (world frame, m), at :attr:`camera_speed`.
     camera_goal: ClassVar[np.ndarray]
+    #: How far the commanded camera position moves per step (m).
+    camera_speed: ClassVar[float] = SPEED
 
     def __init__(self, env: MVSEnv):
         self.env = env
@@ -150,6 +152,10 @@ class ScriptedExpert(abc.ABC):
         """The move after the fingers closed on nothing: by default, approach again."""
         return self._approach(tcp, tcp_rot)
 
+    def _camera_goal(self) -> np.ndarray:
+        """Where the camera heads this step: by default the fixed :attr:`camera_goal`."""
+        return self.camera_goal
+
     @abc.abstractmethod
     def _resync_orientation(self, tcp_rot: np.ndarray) -> None:
         """Start the commanded orientation at the measured one when it is unset or more than
@@ -179,7 +185,7 @@ class ScriptedExpert(abc.ABC):
         them."""
         assert self._target is not None and self._camera is not None
         self._target = step_towards(self._target, move.goal, move.speed)
-        self._camera = step_towards(self._camera, self.camera_goal, SPEED)
+        self._camera = step_towards(self._camera, self._camera_goal(), self.camera_speed)
         euler = self._turn(move.orientation)
         command = ExpertCommand(self._target.copy(), euler, self._camera.copy(), move.opening)
         return self._encode(command)

@@ -113,18 +113,27 @@ class PickPlaceExpert(ScriptedExpert):
         target = self.task.target_pos
         error_xy = np.linalg.norm(target[:2] - cube[:2])
         yaw = self._yaw if self._yaw is not None else 0.0
+        carry = self._carry_height(cube)
         if error_xy > ALIGN_XY:
-            if cube[2] < CARRY_HEIGHT - 0.03:  # lift before moving sideways
-                goal = np.array([tcp[0], tcp[1], CARRY_HEIGHT + grip_offset[2] + 0.01])
-                if cube[2] > CUBE_HALF + 0.03:  # clear of the floor: start moving
+            if cube[2] < carry - 0.03:  # lift before moving sideways
+                goal = np.array([tcp[0], tcp[1], carry + grip_offset[2] + 0.01])
+                if cube[2] > self._sideways_from(carry):  # clear of the floor: start moving
                     goal[:2] = target[:2] + grip_offset[:2]
             else:
-                goal = np.array([*(target[:2] + grip_offset[:2]), CARRY_HEIGHT + grip_offset[2]])
+                goal = np.array([*(target[:2] + grip_offset[:2]), carry + grip_offset[2]])
             return Move(goal, yaw, CLOSED, SPEED)
         # Over the target: lower until the cube rests on the floor, then open.
         goal = np.array([*(target[:2] + grip_offset[:2]), CUBE_HALF + grip_offset[2]])
         opening = OPEN if cube[2] < CUBE_HALF + 0.004 else CLOSED
         return Move(goal, yaw, opening, FINE_SPEED)
+
+    def _carry_height(self, cube: np.ndarray) -> float:
+        """The cube centre's height while carrying it to the target."""
+        return CARRY_HEIGHT
+
+    def _sideways_from(self, carry: float) -> float:
+        """The cube centre's height from which the lift may move towards the target."""
+        return CUBE_HALF + 0.03
 
     def _after_failed_grasp(self, tcp: np.ndarray, tcp_rot: np.ndarray) -> Move:
         """Closed on nothing: open and start again from above."""

@@ -40,12 +40,20 @@ class PickPlaceTask(Task):
     object_geoms = ("cube",)
     target_geoms = ("target",)
     environment_state_size = 16
+    #: Where the target lies on the floor (x, y), m.
+    target_xy: tuple[float, float] = TARGET_XY
+    #: The cube centre's start region (x range, y range), m.
+    cube_x: tuple[float, float] = CUBE_X
+    cube_y: tuple[float, float] = CUBE_Y
+    #: The start pose: TCP (pointing down) and camera positions, m.
+    start_tcp: tuple[float, float, float] = START_TCP
+    start_camera: tuple[float, float, float] = START_CAMERA
 
     def start_targets(self) -> IKTargets:
         return IKTargets(
-            tcp_pos=np.array(START_TCP),
+            tcp_pos=np.array(self.start_tcp),
             tcp_rot=GRIPPER_DOWN,
-            camera_pos=np.array(START_CAMERA),
+            camera_pos=np.array(self.start_camera),
             opening=0.085,
         )
 
@@ -56,13 +64,13 @@ class PickPlaceTask(Task):
         self.cube_body = model.body("cube").id
         self.cube_geom = model.geom("cube").id
         self.tcp_site = model.site(TCP_SITE).id
-        self.target_pos = np.array([*TARGET_XY, CUBE_HALF])
-        model.body("target").pos[:2] = TARGET_XY
+        self.target_pos = np.array([*self.target_xy, CUBE_HALF])
+        model.body("target").pos[:2] = self.target_xy
 
     def sample_cube_xy(self, rng: np.random.Generator) -> np.ndarray:
         """Uniform over the start region, at least MIN_START_DISTANCE from the target."""
         while True:
-            xy = np.array([rng.uniform(*CUBE_X), rng.uniform(*CUBE_Y)])
+            xy = np.array([rng.uniform(*self.cube_x), rng.uniform(*self.cube_y)])
             if np.linalg.norm(xy - self.target_pos[:2]) >= MIN_START_DISTANCE:
                 return xy
 
