@@ -44,6 +44,11 @@ FLOOR_GEOM = "floor"
 OPENING_RANGE = (0.0, 0.085)  # metres between the finger pads
 ELBOW_IK_MAX = 2.69  # rad: joint4 just short of the stretched arm (2.742), see robot_spec
 
+# Geom group of a task's static obstacles (walls, shelves): the IK keeps the arms clear of
+# them (drift_envs.ik.collisions.obstacle_groups) and the experts' line-of-sight rays test
+# them. Group 2 is drawn by default, so they show in every image.
+OBSTACLE_GROUP = 2
+
 # Collision bits (contype / conaffinity): world 1, gripper arm 2, camera arm 4, objects 8.
 WORLD_BIT, GRIPPER_BIT, CAMERA_BIT, OBJECT_BIT = 1, 2, 4, 8
 

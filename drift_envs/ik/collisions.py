@@ -1,4 +1,5 @@
-"""The geom pairs the IK keeps apart, for any backend: the two arms, and the arms and the floor.
+"""The geom pairs the IK keeps apart, for any backend: the two arms, the arms and the floor,
+and the arms and a task's static obstacles (world geoms in :data:`drift_envs.scene.OBSTACLE_GROUP`).
 
 Pairs follow MuJoCo's own rules for which geoms can collide: geoms of one body (or of bodies
 welded together), of a body and its parent, and pairs whose contype / conaffinity bits do not
@@ -60,6 +61,38 @@ def collision_groups(model: mujoco.MjModel) -> tuple[CollisionGroup, CollisionGr
         ),
         CollisionGroup(
             low, (model.geom(scene.FLOOR_GEOM).id,), minimum_distance=0.002, detection_distance=0.05
+        ),
+    )
+
+
+def obstacle_geoms(model: mujoco.MjModel) -> tuple[int, ...]:
+    """The colliding geoms fixed to the world in geom group
+    :data:`drift_envs.scene.OBSTACLE_GROUP` (walls, shelves: what a task puts in the way)."""
+    return tuple(
+        g
+        for g in range(model.ngeom)
+        if int(model.geom_group[g]) == scene.OBSTACLE_GROUP
+        and int(model.body_weldid[model.geom_bodyid[g]]) == 0
+        and (model.geom_contype[g] or model.geom_conaffinity[g])
+    )
+
+
+def obstacle_groups(model: mujoco.MjModel) -> tuple[CollisionGroup, ...]:
+    """Each arm from link4 out against the scene's obstacles (:func:`obstacle_geoms`), kept
+    as far apart as the two arms (0.03 m, one margin for placo); empty without obstacles."""
+    obstacles = obstacle_geoms(model)
+    if not obstacles:
+        return ()
+    arms, _ = collision_groups(model)
+    low = subtree_geoms(model, scene.GRIPPER_ARM + "link4") + subtree_geoms(
+        model, scene.CAMERA_ARM + "link4"
+    )
+    return (
+        CollisionGroup(
+            low,
+            obstacles,
+            minimum_distance=arms.minimum_distance,
+            detection_distance=arms.detection_distance,
         ),
     )
 

@@ -19,7 +19,7 @@ from drift_envs.ik.backend import (
     IKBackend,
     joint_speeds,
 )
-from drift_envs.ik.collisions import collision_groups, group_pairs
+from drift_envs.ik.collisions import collision_groups, group_pairs, obstacle_groups
 from drift_envs.ik.mink_collision_limit import CollisionLimit
 from drift_envs.ik.mink_level_task import LevelTask
 from drift_envs.ik.targets import IKTargets
@@ -34,8 +34,8 @@ class MinkIK(IKBackend):
     axis horizontal), or a full frame task when an orientation is given; a small posture task.
     Limits: joint ranges, joint and rail speeds, and collision avoidance
     (:class:`drift_envs.ik.mink_collision_limit.CollisionLimit`) between the two arms and
-    between each arm and the floor. The fingers are set from the opening and frozen in the
-    QP. QP solver: daqp.
+    between each arm and the floor or a task's static obstacles. The fingers are set from the
+    opening and frozen in the QP. QP solver: daqp.
 
     Args: those of :class:`IKBackend`.
     """
@@ -104,7 +104,7 @@ class MinkIK(IKBackend):
                 minimum_distance=group.minimum_distance,
                 detection_distance=group.detection_distance,
             )
-            for group in collision_groups(model)
+            for group in (*collision_groups(model), *obstacle_groups(model))
         ]
         joint_limit = mink.ConfigurationLimit(model, min_distance_from_limits=JOINT_LIMIT_MARGIN)
         # Frozen fingers sit anywhere in their range, the margin included (open = at the end).

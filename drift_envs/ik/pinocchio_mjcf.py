@@ -12,7 +12,8 @@ kinematics is written by hand: it is MuJoCo's own compiled description, so the t
 rounding (``tests/envs/test_placo_ik.py``).
 
 World planes (the floor) are left out of the document; :func:`plane_geoms` lists them for the
-backend to add as half-spaces.
+backend to add as half-spaces. Other world geoms (a task's walls) hang on the root body, which
+stays at the world origin.
 """
 
 from __future__ import annotations
@@ -68,12 +69,10 @@ def pinocchio_geometry_names(model: mujoco.MjModel) -> dict[int, str]:
     count: dict[int, int] = {}
     for g in range(model.ngeom):
         if int(model.geom_type[g]) in _GEOM_TYPES and is_colliding(model, g):
-            body = int(model.geom_bodyid[g])
-            if body == 0:
-                continue
+            body = int(model.geom_bodyid[g])  # world geoms (a task's walls) go on the root
             k = count.get(body, 0)
             count[body] = k + 1
-            names[g] = f"{model.body(body).name}_{k}"
+            names[g] = f"{ROOT_BODY if body == 0 else model.body(body).name}_{k}"
     return names
 
 

@@ -29,7 +29,7 @@ from drift_envs.ik.backend import (
     IKBackend,
     joint_speeds,
 )
-from drift_envs.ik.collisions import collision_groups, group_pairs
+from drift_envs.ik.collisions import collision_groups, group_pairs, obstacle_groups
 from drift_envs.ik.image_roll import image_roll
 from drift_envs.ik.pinocchio_mjcf import pinocchio_geometry_names, pinocchio_mjcf, plane_geoms
 from drift_envs.ik.targets import IKTargets
@@ -111,7 +111,8 @@ class PlacoIK(IKBackend):
     - a posture task per group (arm joints, rails ten times heavier);
     - joint ranges (hard), joint and rail speeds (hard), and placo's collision-avoidance
       constraint (pinocchio/coal distances on the same primitive geoms as MuJoCo's) between
-      the two arms and between each arm and the floor.
+      the two arms and between each arm and the floor or a task's static obstacles (these
+      keep the arms' own 0.03 m, placo's one margin).
 
     Weights are mink's costs squared (placo weighs squared residuals, mink the residuals),
     mink's Levenberg-Marquardt damping of the TCP, camera and look-at tasks is added to the
@@ -202,7 +203,7 @@ class PlacoIK(IKBackend):
                 pinocchio.GeometryObject(names[plane], 0, 0, pinocchio.SE3.Identity(), halfspace)
             )
         count = 0
-        for group in (arms, floor):
+        for group in (arms, floor, *obstacle_groups(model)):
             for a, b in group_pairs(model, group):
                 collision_model.addCollisionPair(
                     pinocchio.CollisionPair(
