@@ -22,9 +22,13 @@ __version__ = "0.2.0"
 
 MAX_EPISODE_STEPS = 500
 
-ENV_IDS = ("DriftMVS-PickPlace-v0", "DriftMVS-Microwave-v0")
+ENV_IDS = ("DriftMVS-PickPlace-v0", "DriftMVS-Microwave-v0", "DriftMVS-Occluded-v0")
 #: Short task names (as the example scripts take them) and their env ids.
-TASKS = {"pick_place": "DriftMVS-PickPlace-v0", "microwave": "DriftMVS-Microwave-v0"}
+TASKS = {
+    "pick_place": "DriftMVS-PickPlace-v0",
+    "microwave": "DriftMVS-Microwave-v0",
+    "occluded": "DriftMVS-Occluded-v0",
+}
 
 _gym.register(
     id="DriftMVS-PickPlace-v0",
@@ -34,6 +38,11 @@ _gym.register(
 _gym.register(
     id="DriftMVS-Microwave-v0",
     entry_point="drift_envs.tasks.microwave:MicrowaveEnv",
+    max_episode_steps=MAX_EPISODE_STEPS,
+)
+_gym.register(
+    id="DriftMVS-Occluded-v0",
+    entry_point="drift_envs.tasks.occluded:OccludedEnv",
     max_episode_steps=MAX_EPISODE_STEPS,
 )
 

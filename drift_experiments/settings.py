@@ -28,7 +28,7 @@ from drift_experiments.presets import PRESETS, RunConfig, check_types, preset_fo
 # Written out so that --help needs no import of torch or MuJoCo; a test keeps them equal to
 # drift_policy.dagger.ALGORITHMS, drift_envs.TASKS and PRESETS.
 Algo = Literal["bc", "hg-dagger", "drift-dagger", "drift-dagger-lora", "drift-dagger-lora-sched"]
-Task = Literal["pick_place", "microwave"]
+Task = Literal["pick_place", "microwave", "occluded"]
 PresetName = Literal["smoke", "demo", "cpu", "cpu-large", "cpu-pixels", "paper"]
 Split = Literal["validation", "test"]
 VideoChoice = Literal["first", "successes-first"]

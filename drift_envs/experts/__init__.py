@@ -14,15 +14,17 @@ import gymnasium as gym
 from drift_envs.errors import InvalidArgumentError
 from drift_envs.experts.base import Expert, ScriptedExpert
 from drift_envs.experts.microwave import MicrowaveExpert
+from drift_envs.experts.occluded import OccludedExpert
 from drift_envs.experts.pick_place import PickPlaceExpert
 from drift_envs.mvs_env import MVSEnv
 from drift_envs.tasks.base import Task
 from drift_envs.tasks.microwave import MicrowaveTask
+from drift_envs.tasks.occluded import OccludedTask
 from drift_envs.tasks.pick_place import PickPlaceTask
 
 #: The scripted expert of each task.
 EXPERTS: Mapping[type[Task], type[ScriptedExpert]] = MappingProxyType(
-    {PickPlaceTask: PickPlaceExpert, MicrowaveTask: MicrowaveExpert}
+    {PickPlaceTask: PickPlaceExpert, MicrowaveTask: MicrowaveExpert, OccludedTask: OccludedExpert}
 )
 
 __all__ = ["EXPERTS", "Expert", "ScriptedExpert", "make_expert"]
