@@ -16,6 +16,9 @@ from drift_envs.mvs_env import MVSEnv
 from drift_envs.tasks.pick_place import PickPlaceEnv
 
 IK_BACKENDS = ("mink", "placo")
+#: The tasks whose start pose shows the object in the first image (the occluded task hides
+#: it on purpose).
+FIRST_IMAGE_SHOWS_OBJECT = ("DriftMVS-PickPlace-v0", "DriftMVS-Microwave-v0")
 
 
 def make_env(ik_backend: str = "mink", **kwargs) -> PickPlaceEnv:

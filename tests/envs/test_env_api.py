@@ -308,7 +308,11 @@ def test_rendered_viewpoint_centres_the_fingertips():
 
 def test_registered_ids_and_version():
     assert "DriftMVS-PickPlace-v0" in gym.registry
-    assert drift_envs.ENV_IDS == ("DriftMVS-PickPlace-v0", "DriftMVS-Microwave-v0")
+    assert drift_envs.ENV_IDS == (
+        "DriftMVS-PickPlace-v0",
+        "DriftMVS-Microwave-v0",
+        "DriftMVS-Occluded-v0",
+    )
     for env_id in drift_envs.ENV_IDS:
         assert env_id in gym.registry
         assert gym.spec(env_id).max_episode_steps == 500

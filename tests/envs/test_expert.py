@@ -155,7 +155,7 @@ def test_closing_on_nothing_lasts_close_steps_then_the_fingers_open(env_id):
         env.step(action)
     assert commanded_opening(action) == CLOSED, "the expert never closed the fingers"
     # Take the object away as the fingers start to close (contacts updated at once).
-    if env_id == "DriftMVS-PickPlace-v0":
+    if isinstance(env.task, PickPlaceTask):  # pick and place, occluded
         env.task.place_cube(env.data, np.array([0.2, 0.4, 0.025]))
     else:
         env.task.set_door(env.data, 0.3)

@@ -1,6 +1,7 @@
 """The arm camera sees the work from the first frame: the task's object (the cube, the oven's
 handle) is in the default 96 x 96 ``viewpoint`` image at reset and stays there while the
-expert works.
+expert works, on the tasks that promise it (:data:`FIRST_IMAGE_SHOWS_OBJECT`; the occluded
+task promises the opposite, ``tests/envs/test_occluded.py``).
 
 "In view" means at least :data:`IN_VIEW` pixels of the object's geom in the segmentation pass
 of the viewpoint camera at the env's image size (what is hidden behind the hand or the arm
@@ -16,7 +17,7 @@ import pytest
 
 import drift_envs
 from drift_envs.mvs_env import MVSEnv
-from tests.envs.helpers import IK_BACKENDS, object_pixels
+from tests.envs.helpers import FIRST_IMAGE_SHOWS_OBJECT, IK_BACKENDS, object_pixels
 
 IN_VIEW = 20  # pixels of the object at 96 x 96 (issue 16's measure)
 
@@ -45,7 +46,11 @@ def _pixels_at_reset(env: MVSEnv, seeds: range) -> np.ndarray:
     return np.array(counts)
 
 
-@pytest.mark.parametrize("env_id", drift_envs.ENV_IDS)
+def test_the_tasks_that_promise_a_first_view_are_registered():
+    assert set(FIRST_IMAGE_SHOWS_OBJECT) < set(drift_envs.ENV_IDS)
+
+
+@pytest.mark.parametrize("env_id", FIRST_IMAGE_SHOWS_OBJECT)
 def test_the_object_is_in_view_at_reset_on_seeds_0_to_19(env_id):
     env = _env(env_id)
     counts = _pixels_at_reset(env, range(20))
@@ -56,7 +61,7 @@ def test_the_object_is_in_view_at_reset_on_seeds_0_to_19(env_id):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("ik_backend", IK_BACKENDS)
-@pytest.mark.parametrize("env_id", drift_envs.ENV_IDS)
+@pytest.mark.parametrize("env_id", FIRST_IMAGE_SHOWS_OBJECT)
 def test_the_object_is_in_view_at_reset_on_95_of_seeds_0_to_99(env_id, ik_backend):
     env = _env(env_id, ik_backend)
     counts = _pixels_at_reset(env, range(100))
@@ -68,7 +73,7 @@ def test_the_object_is_in_view_at_reset_on_95_of_seeds_0_to_99(env_id, ik_backen
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("env_id", drift_envs.ENV_IDS)
+@pytest.mark.parametrize("env_id", FIRST_IMAGE_SHOWS_OBJECT)
 def test_the_object_stays_in_view_while_the_expert_works(env_id):
     """Every step of ten expert episodes, from reset to success."""
     env = _env(env_id)

@@ -15,7 +15,7 @@ import drift_envs
 from drift_envs import InvalidArgumentError
 from drift_envs.mvs_env import MVSEnv
 from drift_envs.tasks.pick_place import PickPlaceTask
-from tests.envs.helpers import viewpoint_geoms
+from tests.envs.helpers import FIRST_IMAGE_SHOWS_OBJECT, viewpoint_geoms
 
 KEYS = ("object_pixels", "target_pixels")
 
@@ -43,9 +43,14 @@ def test_pixel_envs_report_what_the_camera_shows_on_reset_and_every_step(env_id,
     _, info = env.reset(seed=3)
     expert.reset()
     assert {k: info[k] for k in KEYS} == _independent_counts(base)
-    assert info["object_pixels"] >= 20  # the object is in view at reset
+    if env_id in FIRST_IMAGE_SHOWS_OBJECT:
+        assert info["object_pixels"] >= 20  # the object is in view at reset
+        steps = 12
+    else:  # hidden at first: the expert's camera needs a few more steps to see it
+        assert info["object_pixels"] < 20
+        steps = 40
     seen = []
-    for _ in range(12):
+    for _ in range(steps):
         _, _, _, _, info = env.step(expert.act())
         assert {k: info[k] for k in KEYS} == _independent_counts(base)
         assert all(isinstance(info[k], int) and 0 <= info[k] <= 80 * 60 for k in KEYS)
