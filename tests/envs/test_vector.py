@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import drift_envs
+from tests.envs.helpers import FIRST_IMAGE_SHOWS_OBJECT
 
 KWARGS = {"width": 32, "height": 32, "reward_type": "dense"}
 STEPS = 20
@@ -41,6 +42,8 @@ def test_async_vector_rollouts_equal_the_same_seeds_run_one_by_one(env_id):
     assert isinstance(vec, gym.vector.AsyncVectorEnv)
     vec.reset_async(seed=100)
     obs, _ = vec.reset_wait(timeout=120)  # a worker that cannot render hangs: fail instead
+    states = [state["environment_state"] for state in vec.call("state_observation")]
+    assert not np.array_equal(states[0], states[1])  # the workers' seeds differ
     vec_obs, vec_rewards = [obs], []
     for t in range(STEPS):
         obs, reward, terminated, truncated, _ = vec.step(actions[t])
@@ -57,7 +60,9 @@ def test_async_vector_rollouts_equal_the_same_seeds_run_one_by_one(env_id):
         np.testing.assert_array_equal(np.array(vec_rewards)[:, i], rewards)
         assert min(rewards) > 0.0  # dense rewards: something real was compared
     first = vec_obs[0]["pixels"]["viewpoint"]
-    assert first.std() > 10 and not np.array_equal(first[0], first[1])  # seeds differ
+    assert first.std() > 10
+    if env_id in FIRST_IMAGE_SHOWS_OBJECT:  # the seeds' objects show at reset
+        assert not np.array_equal(first[0], first[1])
     probe.close()
 
 
