@@ -75,11 +75,11 @@ class OccludedExpert(PickPlaceExpert):
     """Pick and place round an obstacle: the camera goes where it sees what the gripper needs.
 
     The grasp machine is :class:`PickPlaceExpert`'s. Added: :meth:`_camera_goal` picks, among
-    candidate camera positions, one from which every ray to the cube's points (and, holding
-    the cube, the target's) misses the obstacles, preferring a view across the fingers, the
-    :data:`VIEW_DISTANCE` and little travel; the hover and carry heights rise above an
-    obstacle when the straight way to them crosses it. Like the other experts it reads the
-    simulator at every call and acts from any state.
+    candidate camera positions, one whose rays reach the most of the cube's points (and,
+    holding the cube, the target's) past the wall and the arms, preferring a view across the
+    fingers, the :data:`VIEW_DISTANCE` and little travel; the hover and carry heights rise
+    above an obstacle when the straight way to them crosses it. Like the other experts it
+    reads the simulator at every call and acts from any state.
     """
 
     task: OccludedTask
@@ -99,7 +99,8 @@ class OccludedExpert(PickPlaceExpert):
         self._mount = int(model.site_bodyid[model.site(scene.CAMERA_SITE).id])
         super().__init__(env)
         # What a ray may hit on its way to a point and still count as seeing it.
-        self._seen = {self.task.cube_geom, model.geom("target").id}
+        names = (*self.task.object_geoms, *self.task.target_geoms)
+        self._seen = {model.geom(name).id for name in names}
 
     def reset(self) -> None:
         super().reset()
