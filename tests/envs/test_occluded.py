@@ -20,7 +20,13 @@ from drift_envs.ik.collisions import group_pairs, obstacle_geoms, obstacle_group
 from drift_envs.mvs_env import MVSEnv
 from drift_envs.tasks.occluded import OccludedEnv, OccludedTask
 from drift_envs.tasks.pick_place import PickPlaceEnv
-from tests.envs.helpers import IK_BACKENDS, finish, hold_action, reduced_action
+from tests.envs.helpers import (
+    IK_BACKENDS,
+    expert_success_rate,
+    finish,
+    hold_action,
+    reduced_action,
+)
 
 ENV_ID = "DriftMVS-Occluded-v0"
 IN_VIEW = 20
@@ -260,6 +266,12 @@ def test_the_expert_succeeds_on_95_of_seeds_0_to_99_with_the_cube_in_view(ik_bac
     assert successes >= 95
     assert seen / steps >= 0.9
     env.close()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("action_space", ["ee", "joint"])
+def test_the_expert_acts_in_the_other_action_spaces(action_space):
+    assert expert_success_rate(ENV_ID, action_space, range(100, 110)) >= 0.9
 
 
 def test_the_expert_acts_after_a_learner_wandered_off():
