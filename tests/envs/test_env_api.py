@@ -56,7 +56,8 @@ def test_observation_layout():
     assert obs["pixels"]["viewpoint"].shape == (60, 80, 3)
     assert obs["pixels"]["viewpoint"].dtype == np.uint8
     assert obs["agent_pos"].shape == (10,) and obs["agent_pos"].dtype == np.float32
-    assert info == {"is_success": False}
+    assert set(info) == {"is_success", "object_pixels", "target_pixels"}
+    assert info["is_success"] is False
     env.close()
     state = gym.make("DriftMVS-PickPlace-v0", obs_type="state")
     obs, _ = state.reset(seed=0)
@@ -307,7 +308,11 @@ def test_rendered_viewpoint_centres_the_fingertips():
 
 def test_registered_ids_and_version():
     assert "DriftMVS-PickPlace-v0" in gym.registry
-    assert drift_envs.ENV_IDS == ("DriftMVS-PickPlace-v0", "DriftMVS-Microwave-v0")
+    assert drift_envs.ENV_IDS == (
+        "DriftMVS-PickPlace-v0",
+        "DriftMVS-Microwave-v0",
+        "DriftMVS-Occluded-v0",
+    )
     for env_id in drift_envs.ENV_IDS:
         assert env_id in gym.registry
         assert gym.spec(env_id).max_episode_steps == 500
