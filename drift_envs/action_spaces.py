@@ -31,6 +31,7 @@ from drift_envs.rotations import (
     level_look_at,
     relative_euler,
 )
+from drift_envs.scene import CAMERA_ARM, ROBOT_JOINTS
 from drift_envs.spaces import EE, REDUCED_EE, ActionLayout, joint_layout
 
 if TYPE_CHECKING:
@@ -39,6 +40,10 @@ if TYPE_CHECKING:
 # A joint-space expert's own IK is moved back to the measured joints when it is this far
 # (rad or m, any joint) from them: a learner acted, or the arm was stopped by something.
 JOINT_RESYNC = 0.1
+# The camera's joints in the robot joint vector: its rail and its arm's seven joints.
+CAMERA_JOINTS = np.array(
+    [i for i, name in enumerate(ROBOT_JOINTS) if name.startswith(CAMERA_ARM)], dtype=int
+)
 
 
 @dataclass(frozen=True)
@@ -125,6 +130,11 @@ class ActionSpace(abc.ABC):
     def encoder(self, env: MVSEnv) -> CommandEncoder:
         """A new encoder of expert commands into this space's actions, for ``env``."""
 
+    @abc.abstractmethod
+    def hold_camera(self, physical: np.ndarray, env: MVSEnv) -> np.ndarray:
+        """``physical`` with its camera part replaced so that the camera stays where it
+        started (``camera="fixed"``); a new array."""
+
 
 class _EndEffectorSpace(ActionSpace):
     """An end-effector space: actions are IK targets, solved one control step at a time."""
@@ -161,6 +171,11 @@ class ReducedEESpace(_EndEffectorSpace):
     def encoder(self, env: MVSEnv) -> CommandEncoder:
         return _ReducedEncoder(self, env)
 
+    def hold_camera(self, physical: np.ndarray, env: MVSEnv) -> np.ndarray:
+        held = physical.copy()
+        held[6:9] = env.start_camera_pos  # the IK still points it at the look-at point
+        return held
+
 
 class EESpace(_EndEffectorSpace):
     """``"ee"`` (13): as ``reduced_ee`` with the camera's Euler angles (relative to a level
@@ -184,6 +199,17 @@ class EESpace(_EndEffectorSpace):
     def encoder(self, env: MVSEnv) -> CommandEncoder:
         return _EEEncoder(self, env)
 
+    def hold_camera(self, physical: np.ndarray, env: MVSEnv) -> np.ndarray:
+        """The start position, and the orientation ``reduced_ee``'s IK would give it there
+        (looking at the commanded TCP's look-at point, level): the commanded orientation is
+        replaced too, so that the camera cannot look elsewhere."""
+        held = physical.copy()
+        held[6:9] = env.start_camera_pos
+        tcp_rot = from_relative_euler(physical[3:6], GRIPPER_DOWN)
+        look_at = physical[:3] + tcp_rot @ env.look_at_offset
+        held[9:12] = relative_euler(level_look_at(held[6:9], look_at), CAMERA_FORWARD)
+        return held
+
 
 class JointSpace(ActionSpace):
     """``"joint"`` (17): both rails, both arms' joints, opening; sent to the servos as they
@@ -200,6 +226,13 @@ class JointSpace(ActionSpace):
 
     def encoder(self, env: MVSEnv) -> CommandEncoder:
         return _JointEncoder(self, env)
+
+    def hold_camera(self, physical: np.ndarray, env: MVSEnv) -> np.ndarray:
+        """The camera rail and the camera arm's joints at their start values (the camera
+        keeps its start pose, orientation included: no IK to point it)."""
+        held = physical.copy()
+        held[CAMERA_JOINTS] = env.start_q[CAMERA_JOINTS]
+        return held
 
 
 class _ReducedEncoder(CommandEncoder):

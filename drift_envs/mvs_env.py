@@ -37,6 +37,7 @@ from drift_envs.visibility import VISIBILITY_KEYS, VisibilityCounter
 
 OBS_TYPES = ("pixels_agent_pos", "pixels", "state")
 REWARD_TYPES = ("sparse", "dense")
+CAMERA_MODES = ("active", "fixed")
 CONTROL_SUBSTEPS = 20  # 1 ms physics steps per 50 Hz control step
 START_SETTLE_STEPS = 400  # IK steps to settle the start pose, once per env
 
@@ -76,6 +77,7 @@ class MVSEnv(gym.Env[dict, np.ndarray]):
         ik_backend: str = "mink",
         look_at_offset: Sequence[float] = (0.0, 0.0, 0.0),
         visibility: bool | None = None,
+        camera: str = "active",
     ):
         if not isinstance(task, Task):
             raise InvalidArgumentError(f"task must be a drift_envs Task, got {type(task).__name__}")
@@ -93,6 +95,8 @@ class MVSEnv(gym.Env[dict, np.ndarray]):
         self.reward_type = check_choice("reward_type", reward_type, REWARD_TYPES)
         self.ik_backend_name = check_choice("ik_backend", ik_backend, IK_BACKENDS)
         self.look_at_offset = np.asarray(look_at_offset, dtype=float)
+        #: "active": the action moves the camera; "fixed": it stays where it starts.
+        self.camera = check_choice("camera", camera, CAMERA_MODES)
         if visibility is not None and not isinstance(visibility, bool):
             raise InvalidArgumentError(
                 f"visibility must be True, False or None (on with pixel observations), "
@@ -173,6 +177,8 @@ class MVSEnv(gym.Env[dict, np.ndarray]):
         )
         start = task.start_targets()
         self.start_q = self.ik.settle(start, steps=START_SETTLE_STEPS)
+        self.start_camera_pos = np.array(start.camera_pos, dtype=float)
+        self.start_camera_pos.setflags(write=False)
         # From here on the posture task keeps the arms near their start shape.
         self.ik.set_posture(self.start_q)
         self.start_opening = float(start.opening)
@@ -373,7 +379,10 @@ class MVSEnv(gym.Env[dict, np.ndarray]):
         return np.clip(arr, -1.0, 1.0)
 
     def _apply(self, physical: np.ndarray) -> None:
-        """Send the servos the targets of a physical action (:mod:`drift_envs.action_spaces`)."""
+        """Send the servos the targets of a physical action (:mod:`drift_envs.action_spaces`);
+        with ``camera="fixed"`` its camera part first held at the start."""
+        if self.camera == "fixed":
+            physical = self.actions.hold_camera(physical, self)
         servo = self.actions.servo_targets(physical, self.ik)
         q = servo.q
         if servo.velocity is not None:

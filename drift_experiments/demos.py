@@ -22,12 +22,14 @@ def env_kwargs(settings: Settings) -> dict[str, Any]:
         kwargs.update(width=config.image_size, height=config.image_size)
     if config.max_episode_steps is not None:
         kwargs["max_episode_steps"] = config.max_episode_steps
+    if config.camera != "active":  # the default is left out: older datasets record no camera
+        kwargs["camera"] = config.camera
     return kwargs
 
 
 def demos_path(settings: Settings) -> Path:
     """Where the run's demonstrations are: ``--demos-path``, or the cache
-    ``OUT/demos/TASK-OBS[-SIZEpx]-COUNT[-maxSTEPS]-envsVERSION.zarr`` (a new version of
+    ``OUT/demos/TASK-OBS[-SIZEpx]-COUNT[-maxSTEPS][-cameraMODE]-envsVERSION.zarr`` (a new version of
     drift_envs may move the robot's start or the expert, so its demonstrations are new)."""
     if settings.demos_path is not None:
         return Path(settings.demos_path)
@@ -36,7 +38,9 @@ def demos_path(settings: Settings) -> Path:
     config = settings.config
     size = f"-{config.image_size}px" if config.obs != "state" else ""
     steps = f"-max{config.max_episode_steps}" if config.max_episode_steps else ""
-    name = f"{settings.task}-{config.obs}{size}-{config.demos}{steps}-envs{drift_envs.__version__}"
+    camera = "" if config.camera == "active" else f"-camera{config.camera}"
+    name = f"{settings.task}-{config.obs}{size}-{config.demos}{steps}{camera}"
+    name += f"-envs{drift_envs.__version__}"
     return Path(settings.output.out) / "demos" / f"{name}.zarr"
 
 

@@ -25,6 +25,7 @@ GateMode = Literal["thresholds", "paper"]
 GateOn = Literal["targets", "motions"]
 ImageEncoderName = Literal["cnn", "resnet18"]
 RankPolicyName = Literal["uniform", "relative", "energy"]
+CameraMode = Literal["active", "fixed"]
 
 
 def parse_rank(text: str) -> int | Fraction:
@@ -139,6 +140,9 @@ class RunConfig:
     """the image encoder's feature width"""
     crop: int | None = None
     """square random crop in training, centre crop when acting (None: no crop)"""
+    camera: CameraMode = "active"
+    """active: the policy moves the camera; fixed: the camera stays at its start position
+    (the environments' camera="fixed", a control for what moving it is worth)"""
 
     def __post_init__(self) -> None:
         check_types(self)

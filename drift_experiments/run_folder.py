@@ -36,16 +36,22 @@ def _flat(document: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
+#: Run settings (:class:`drift_experiments.presets.RunConfig`) added after runs were first
+#: recorded, each with the value earlier runs ran with.
+ADDED_RUN_SETTINGS: dict[str, Any] = {"camera": "active"}
+
+
 def read_experiment(run_dir: Path) -> dict[str, Any]:
     """The experiment ``RUN/settings.json`` records, with the settings added since it was
-    written at the value the run ran with (:data:`drift_policy.dagger.resume.ADDED_SETTINGS`:
-    a run from before the rank policies ran the uniform rank)."""
+    written at the value the run ran with (:data:`drift_policy.dagger.resume.ADDED_SETTINGS`
+    and :data:`ADDED_RUN_SETTINGS`: a run from before the rank policies ran the uniform rank,
+    one from before the camera setting an active camera)."""
     from drift_policy.dagger.resume import ADDED_SETTINGS
 
     experiment = dict(json.loads((run_dir / SETTINGS).read_text())["experiment"])
     config = experiment.get("settings")
     if isinstance(config, dict):
-        experiment["settings"] = {**ADDED_SETTINGS, **config}
+        experiment["settings"] = {**ADDED_SETTINGS, **ADDED_RUN_SETTINGS, **config}
     return experiment
 
 

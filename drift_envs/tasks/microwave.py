@@ -184,7 +184,7 @@ class MicrowaveEnv(MVSEnv):
 
     The keywords of ``PickPlaceEnv``: ``obs_type``, ``action_space``, ``width``, ``height``,
     ``render_mode``, ``render_width``, ``render_height``, ``render_quality``, ``reward_type``,
-    ``ik_backend``, ``look_at_offset``, ``visibility``.
+    ``ik_backend``, ``look_at_offset``, ``visibility``, ``camera``.
 
     ## Version History
 
@@ -196,7 +196,8 @@ class MicrowaveEnv(MVSEnv):
       counter's 1.6 m). Unknown keywords raise :class:`drift_envs.errors.UnknownKeywordError`
       (a ``TypeError``, as before).
     * v0 in drift-mvs 0.4.0: ``info`` carries ``object_pixels`` and ``target_pixels`` (keyword
-      ``visibility``); observations, rewards and dynamics are unchanged.
+      ``visibility``); keyword ``camera`` (``"fixed"``: a fixed-camera control); with the
+      defaults, observations, rewards and dynamics are unchanged.
     """
 
     def __init__(self, **kwargs: Any):

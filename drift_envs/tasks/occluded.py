@@ -102,7 +102,7 @@ class OccludedEnv(MVSEnv):
 
     The keywords of ``PickPlaceEnv`` (``obs_type``, ``action_space``, ``width``, ``height``,
     ``render_mode``, ``render_width``, ``render_height``, ``render_quality``,
-    ``reward_type``, ``ik_backend``, ``look_at_offset``, ``visibility``), with the same
+    ``reward_type``, ``ik_backend``, ``look_at_offset``, ``visibility``, ``camera``), with the same
     defaults and meanings.
 
     ## The wall and the IK

@@ -236,6 +236,16 @@ class PickPlaceEnv(MVSEnv):
     ``visibility=False`` leaves them out. The pass costs about as much as the colour image
     (``benchmarks/env_speed.py``).
 
+    ## Fixed camera
+
+    ``camera="fixed"`` holds the camera at its start position whatever the action asks: in
+    ``reduced_ee`` the camera's position targets are replaced by the start position and the
+    IK still turns it to look at the look-at point (so the TCP stays in the image); in ``ee``
+    the commanded orientation is replaced by that same look-at orientation; in ``joint`` the
+    camera rail and the camera arm's joints stay at their start values. The action space is
+    unchanged, so any learner runs as it is: the control that measures what moving the camera
+    is worth. The scripted experts read the simulator, not the image, and succeed either way.
+
     ## Arguments
 
     | Keyword          | Default              | Meaning                                         |
@@ -250,6 +260,7 @@ class PickPlaceEnv(MVSEnv):
     | ik_backend       | "mink"               | "mink" or "placo" (needs the extra ``placo``)   |
     | look_at_offset   | (0, 0, 0)            | look-at point in the TCP frame (m)              |
     | visibility       | None                 | pixel counts in info (None: with pixel obs)     |
+    | camera           | "active"             | "fixed": the camera stays where it starts       |
 
     ## Version History
 
@@ -261,7 +272,8 @@ class PickPlaceEnv(MVSEnv):
       (0.45, -1.35, 1.0), fovy 50). Unknown keywords raise
       :class:`drift_envs.errors.UnknownKeywordError` (a ``TypeError``, as before).
     * v0 in drift-mvs 0.4.0: ``info`` carries ``object_pixels`` and ``target_pixels`` (keyword
-      ``visibility``); observations, rewards and dynamics are unchanged.
+      ``visibility``); keyword ``camera`` (``"fixed"``: a fixed-camera control); with the
+      defaults, observations, rewards and dynamics are unchanged.
     """
 
     def __init__(self, **kwargs: Any):
