@@ -39,6 +39,7 @@ import statistics  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
+from collections.abc import Callable  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -215,24 +216,24 @@ def breakdown(actions: list[np.ndarray], steps: int, backend: str) -> None:
     env.close()
 
 
+def _mean_ms(call: Callable[[], object], calls: int = 50) -> float:
+    """The mean time of ``call`` over ``calls`` calls after one untimed warm-up call, in ms."""
+    call()
+    start = time.perf_counter()
+    for _ in range(calls):
+        call()
+    return 1e3 * (time.perf_counter() - start) / calls
+
+
 def render_costs() -> None:
     """The viewpoint render alone, and the segmentation pass of the visibility counts (part
     of every pixel step's info), at both sizes."""
-    for size in ((96, 96), (640, 480)):
-        pix = PickPlaceEnv(width=size[0], height=size[1])
+    for width, height in ((96, 96), (640, 480)):
+        pix = PickPlaceEnv(width=width, height=height)
         pix.reset(seed=0)
-        pix.render_viewpoint()
-        start = time.perf_counter()
-        for _ in range(50):
-            pix.render_viewpoint()
-        ms = 1e3 * (time.perf_counter() - start) / 50
-        print(f"  render {size[0]}x{size[1]} viewpoint: {ms:.3f} ms")
-        pix.visible_pixels()
-        start = time.perf_counter()
-        for _ in range(50):
-            pix.visible_pixels()
-        ms = 1e3 * (time.perf_counter() - start) / 50
-        print(f"  visibility counts {size[0]}x{size[1]} (segmentation pass): {ms:.3f} ms")
+        print(f"  render {width}x{height} viewpoint: {_mean_ms(pix.render_viewpoint):.3f} ms")
+        ms = _mean_ms(pix.visible_pixels)
+        print(f"  visibility counts {width}x{height} (segmentation pass): {ms:.3f} ms")
         pix.close()
 
 
