@@ -3,8 +3,10 @@
     python benchmarks/env_speed.py            # under a minute
     python benchmarks/env_speed.py --rounds 3 --steps 100 --backends mink --profile
     python benchmarks/env_speed.py --compare-with ../old-checkout   # before / after a change
+    python benchmarks/env_speed.py --task occluded   # another task (pick and place by default)
 
-For each observation configuration (state only, 96x96 pixels, 640x480 pixels) and each IK
+On one task (``--task``; pick and place by default, the only one ``--compare-with`` times),
+for each observation configuration (state only, 96x96 pixels, 640x480 pixels) and each IK
 backend (mink, and placo when its extra is installed) it times ``env.step`` (IK, 20 physics
 steps, observation, success test) on a replay of a recorded expert episode, and the bare
 physics of the same episode: the same model, the recorded servo targets, 20 ``mj_step`` calls
@@ -43,10 +45,11 @@ from collections.abc import Callable  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
 from pathlib import Path  # noqa: E402
 
+import gymnasium as gym  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from drift_envs.mvs_env import CONTROL_SUBSTEPS  # noqa: E402
+from drift_envs.mvs_env import CONTROL_SUBSTEPS, MVSEnv  # noqa: E402
 from drift_envs.tasks.pick_place import PickPlaceEnv  # noqa: E402
 
 CONFIGS = {
@@ -54,7 +57,11 @@ CONFIGS = {
     "pixels 96x96": {"obs_type": "pixels_agent_pos", "width": 96, "height": 96},
     "pixels 640x480": {"obs_type": "pixels_agent_pos", "width": 640, "height": 480},
 }
-GOALS = {"state": 500.0, "pixels 96x96": 200.0}  # the targets, in steps per second
+# The targets, in steps per second, per task (those without a goal are timed all the same).
+GOALS = {
+    "pick_place": {"state": 500.0, "pixels 96x96": 200.0},
+    "occluded": {"pixels 96x96": 150.0},
+}
 
 
 BACKENDS = ("mink", "placo")
@@ -69,6 +76,7 @@ class Args:
     profile: bool = False
     backends: tuple[str, ...] = BACKENDS
     compare_with: str | None = None  # another checkout to time against, round by round
+    task: str = "pick_place"  # a key of drift_envs.TASKS (--compare-with: pick_place only)
 
 
 def available_backends(wanted: tuple[str, ...]) -> tuple[str, ...]:
@@ -85,9 +93,16 @@ def pin_to_one_core() -> int:
     return core
 
 
-def record_expert_episode(seed: int = 0) -> tuple[list[np.ndarray], list[np.ndarray]]:
+def make_env(task: str, **kwargs: object) -> MVSEnv:
+    """The task's environment itself (no wrappers: the replays reset it themselves)."""
+    return gym.make(drift_envs.TASKS[task], disable_env_checker=True, **kwargs).unwrapped
+
+
+def record_expert_episode(
+    seed: int = 0, task: str = "pick_place"
+) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """One expert episode's actions (reduced_ee) and the servo targets they produced."""
-    env = PickPlaceEnv(obs_type="state")
+    env = make_env(task, obs_type="state")
     expert = drift_envs.make_expert(env)
     env.reset(seed=seed)
     actions, controls = [], []
@@ -104,7 +119,7 @@ def record_expert_episode(seed: int = 0) -> tuple[list[np.ndarray], list[np.ndar
 class Replay:
     """Steps an env through the recorded actions, resetting (untimed) at the episode's end."""
 
-    def __init__(self, env: PickPlaceEnv, actions: list[np.ndarray]):
+    def __init__(self, env: MVSEnv, actions: list[np.ndarray]):
         self.env, self.actions, self.index = env, actions, 0
         env.reset(seed=0)
 
@@ -125,7 +140,7 @@ class Replay:
 class BarePhysics:
     """The same episode without the env: the recorded servo targets, 20 mj_step each."""
 
-    def __init__(self, env: PickPlaceEnv, controls: list[np.ndarray]):
+    def __init__(self, env: MVSEnv, controls: list[np.ndarray]):
         self.model, self.controls, self.index = env.model, controls, 0
         env.reset(seed=0)
         self.start = mujoco.MjData(env.model)
@@ -147,9 +162,9 @@ class BarePhysics:
         return total / n
 
 
-def breakdown(actions: list[np.ndarray], steps: int, backend: str) -> None:
+def breakdown(actions: list[np.ndarray], steps: int, backend: str, task: str) -> None:
     """Where a state-only step's time goes, measured piece by piece on the same replay."""
-    env = PickPlaceEnv(obs_type="state", ik_backend=backend)
+    env = make_env(task, obs_type="state", ik_backend=backend)
     env.reset(seed=0)
     ik = env.ik
     rows = [0]
@@ -225,11 +240,11 @@ def _mean_ms(call: Callable[[], object], calls: int = 50) -> float:
     return 1e3 * (time.perf_counter() - start) / calls
 
 
-def render_costs() -> None:
+def render_costs(task: str) -> None:
     """The viewpoint render alone, and the segmentation pass of the visibility counts (part
     of every pixel step's info), at both sizes."""
     for width, height in ((96, 96), (640, 480)):
-        pix = PickPlaceEnv(width=width, height=height)
+        pix = make_env(task, width=width, height=height)
         pix.reset(seed=0)
         print(f"  render {width}x{height} viewpoint: {_mean_ms(pix.render_viewpoint):.3f} ms")
         ms = _mean_ms(pix.visible_pixels)
@@ -240,10 +255,11 @@ def render_costs() -> None:
 def main(args: Args) -> dict[str, dict[str, float]]:
     core = pin_to_one_core()
     backends = available_backends(args.backends)
-    print(f"pinned to CPU core {core}; {args.rounds} interleaved rounds of {args.steps} steps")
-    actions, controls = record_expert_episode()
+    print(f"pinned to CPU core {core}; {args.rounds} interleaved rounds of {args.steps} steps"
+          f" ({args.task})")  # fmt: skip
+    actions, controls = record_expert_episode(task=args.task)
     replays = {
-        (name, backend): Replay(PickPlaceEnv(ik_backend=backend, **kw), actions)
+        (name, backend): Replay(make_env(args.task, ik_backend=backend, **kw), actions)
         for name, kw in CONFIGS.items()
         for backend in backends
     }
@@ -283,7 +299,7 @@ def main(args: Args) -> dict[str, dict[str, float]]:
             line += f"{between:11.2f}x"
         worst = max(statistics.median(env_ms[name, backend]) for backend in backends)
         ratio = max(results[f"{name} {backend}"]["ratio"] for backend in backends)
-        goal = GOALS.get(name)
+        goal = GOALS.get(args.task, {}).get(name)
         verdict = (
             "" if goal is None else f"{goal:.0f}/s {'met' if 1e3 / worst >= goal else 'MISSED'}"
         )
@@ -295,14 +311,14 @@ def main(args: Args) -> dict[str, dict[str, float]]:
     for replay in replays.values():
         replay.env.close()
     for backend in backends:
-        breakdown(actions, args.steps, backend)
-    render_costs()
+        breakdown(actions, args.steps, backend, args.task)
+    render_costs(args.task)
     if args.profile:
         import cProfile
         import pstats
 
         for backend in backends:
-            replay = Replay(PickPlaceEnv(obs_type="state", ik_backend=backend), actions)
+            replay = Replay(make_env(args.task, obs_type="state", ik_backend=backend), actions)
             profiler = cProfile.Profile()
             profiler.runcall(replay.time_steps, args.steps)
             print(f"\nprofile with {backend}:")
@@ -414,8 +430,11 @@ def parse_args(argv: list[str] | None = None) -> Args:
         default=None,
         help="another checkout of this repository to time against, round by round",
     )
+    parser.add_argument("--task", choices=sorted(drift_envs.TASKS), default=Args.task)
     ns = parser.parse_args(argv)
-    return Args(ns.rounds, ns.steps, ns.profile, tuple(ns.backends), ns.compare_with)
+    if ns.compare_with and ns.task != "pick_place":
+        parser.error(f"--compare-with times pick_place only, got --task {ns.task}")
+    return Args(ns.rounds, ns.steps, ns.profile, tuple(ns.backends), ns.compare_with, ns.task)
 
 
 if __name__ == "__main__":
