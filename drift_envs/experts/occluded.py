@@ -20,6 +20,7 @@ import numpy as np
 from drift_envs import scene
 from drift_envs.experts.base import SPEED
 from drift_envs.experts.pick_place import CARRY_HEIGHT, PickPlaceExpert
+from drift_envs.ik.collisions import obstacle_geoms
 from drift_envs.tasks.pick_place import CUBE_HALF
 
 if TYPE_CHECKING:
@@ -93,14 +94,13 @@ class OccludedExpert(PickPlaceExpert):
             [(x, y, z) for x in CANDIDATE_X for y in CANDIDATE_Y for z in CANDIDATE_Z]
         )
         model = env.model
-        obstacles = [g for g in range(model.ngeom) if model.geom_group[g] == scene.OBSTACLE_GROUP]
-        self._obstacles = np.array(obstacles, dtype=int)
+        self._obstacles = np.array(obstacle_geoms(model), dtype=int)  # what the IK avoids
         # The rays start at the optical centre, on the face of the camera's own body.
         self._mount = int(model.site_bodyid[model.site(scene.CAMERA_SITE).id])
         super().__init__(env)
         # What a ray may hit on its way to a point and still count as seeing it.
         names = (*self.task.object_geoms, *self.task.target_geoms)
-        self._seen = {model.geom(name).id for name in names}
+        self._seen = np.array([model.geom(name).id for name in names], dtype=np.int32)
 
     def reset(self) -> None:
         super().reset()
@@ -139,7 +139,7 @@ class OccludedExpert(PickPlaceExpert):
             self.env.model, self.env.data, camera, vec, None, 1, self._mount, geomid, dist,
             None, n, mujoco.mjMAXVAL,
         )  # fmt: skip
-        seen = (geomid < 0) | (dist >= dist_to - 1e-4) | np.isin(geomid, list(self._seen))
+        seen = (geomid < 0) | (dist >= dist_to - 1e-4) | np.isin(geomid, self._seen)
         return float(seen.mean())
 
     def choose_view(self, holding: bool) -> np.ndarray:
