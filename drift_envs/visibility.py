@@ -20,6 +20,9 @@ from drift_envs.rendering import SegmentationView
 
 #: The info keys, and the Task attribute naming each one's geoms.
 VISIBILITY_KEYS = {"object_pixels": "object_geoms", "target_pixels": "target_geoms"}
+#: A count of at least this many pixels is "in view": the object shows enough to be seen at
+#: the default 96 x 96 image size (a threshold in pixels, so it means less at larger images).
+IN_VIEW_PIXELS = 20
 
 
 def geom_ids(model: mujoco.MjModel, names: Sequence[str], what: str) -> np.ndarray:

@@ -17,9 +17,10 @@ import pytest
 
 import drift_envs
 from drift_envs.mvs_env import MVSEnv
+from drift_envs.visibility import IN_VIEW_PIXELS
 from tests.envs.helpers import FIRST_IMAGE_SHOWS_OBJECT, IK_BACKENDS, object_pixels
 
-IN_VIEW = 20  # pixels of the object at 96 x 96 (issue 16's measure)
+IN_VIEW = IN_VIEW_PIXELS  # pixels of the object at 96 x 96
 
 
 def _env(env_id: str, ik_backend: str = "mink") -> MVSEnv:

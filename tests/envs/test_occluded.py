@@ -20,6 +20,7 @@ from drift_envs.ik.collisions import group_pairs, obstacle_geoms, obstacle_group
 from drift_envs.mvs_env import MVSEnv
 from drift_envs.tasks.occluded import OccludedEnv, OccludedTask
 from drift_envs.tasks.pick_place import PickPlaceEnv
+from drift_envs.visibility import IN_VIEW_PIXELS
 from tests.envs.helpers import (
     IK_BACKENDS,
     expert_success_rate,
@@ -29,7 +30,7 @@ from tests.envs.helpers import (
 )
 
 ENV_ID = "DriftMVS-Occluded-v0"
-IN_VIEW = 20
+IN_VIEW = IN_VIEW_PIXELS
 # Steps the expert may take to bring the cube into view (its camera starts behind the wall).
 LOOK_STEPS = 30
 
