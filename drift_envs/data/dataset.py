@@ -7,11 +7,20 @@ Layout of ``demos.zarr`` (a zarr v3 directory store)::
     episodes/<group>/rewards             (T,) float64
     episodes/<group>/is_expert_label     (T,) bool
     episodes/<group>/observations/agent_pos, .../environment_state, .../pixels/viewpoint
+    episodes/<group>/info/object_pixels, .../target_pixels   (T,) int64, when recorded
     .drift.lock                    held (flock) by the one writer
 
 The index (``zarr.json``'s attributes) holds the format version, the env id and keywords the
 data was made with, free-form metadata, the per-step schema and one entry per *committed*
 episode: its group, length, success, number of expert labels and attributes.
+
+``info/<key>`` holds a numeric value of the env's info per step, the one that describes
+observation ``t`` (:attr:`Episode.infos`): the recorders keep the visibility counts
+(``object_pixels``, ``target_pixels``: what the arm camera's image ``t`` shows) where the env
+reports them. Datasets recorded without them have no ``info/`` arrays. The first episode sets
+the schema: a later episode must have every ``info/`` array the dataset has, and the ones it
+has beyond those are not stored (so a run begun before they were recorded resumes into a
+dataset of one format).
 
 **Atomic append.** An episode's arrays are written first, into a new group that the index
 does not name; then a new ``zarr.json`` is written to a temporary file, flushed to disk and
@@ -44,7 +53,7 @@ from typing import Any
 
 import numpy as np
 
-from drift_envs.data.episode import Episode
+from drift_envs.data.episode import INFO_PREFIX, Episode
 from drift_envs.errors import DatasetError, InvalidArgumentError, MissingDependencyError
 
 try:
@@ -103,7 +112,7 @@ class EpisodeReader:
     @property
     def names(self) -> list[str]:
         """The stored arrays: ``actions``, ``rewards``, ``is_expert_label``,
-        ``observations/<key>``."""
+        ``observations/<key>`` and ``info/<key>`` (where recorded)."""
         return list(self.dataset.schema)
 
     def array(self, name: str) -> zarr.Array:
@@ -123,8 +132,9 @@ class EpisodeReader:
         return self.read(f"observations/{key}", start, stop)
 
     def load(self) -> Episode:
-        """The whole episode in memory."""
+        """The whole episode in memory (``infos`` empty for a dataset recorded without)."""
         obs_names = [n for n in self.names if n.startswith("observations/")]
+        info_names = [n for n in self.names if n.startswith(INFO_PREFIX)]
         return Episode(
             observations={n.removeprefix("observations/"): self.read(n) for n in obs_names},
             actions=self.read("actions"),
@@ -132,6 +142,7 @@ class EpisodeReader:
             is_expert_label=self.read("is_expert_label"),
             success=self.success,
             attrs=dict(self.attrs),
+            infos={n.removeprefix(INFO_PREFIX): self.read(n) for n in info_names},
         )
 
 
@@ -336,7 +347,9 @@ class EpisodeDataset:
 
         ``episode`` is an :class:`Episode` or any object with the same fields
         (``observations``, ``actions``, ``rewards``, ``is_expert_label``, ``success``,
-        ``attrs``), such as drift_policy's ``RolloutEpisode``.
+        ``attrs``; ``infos`` optional), such as drift_policy's ``RolloutEpisode``. Its
+        ``info/`` arrays that the dataset's first episode did not have are not stored (see the
+        module docstring).
         """
         self._require_writable()
         if not isinstance(episode, Episode):
@@ -348,6 +361,7 @@ class EpisodeDataset:
                     is_expert_label=episode.is_expert_label,
                     success=episode.success,
                     attrs=dict(episode.attrs),
+                    infos=dict(getattr(episode, "infos", {})),
                 )
             except AttributeError as exc:
                 raise InvalidArgumentError(
@@ -355,6 +369,9 @@ class EpisodeDataset:
                 ) from exc
         episode = episode.validated()
         arrays = episode.arrays()
+        if self._record["schema"]:  # info arrays the dataset does not have are not stored
+            have = self._record["schema"]
+            arrays = {n: a for n, a in arrays.items() if n in have or not n.startswith(INFO_PREFIX)}
         schema = {
             name: {"shape": list(arr.shape[1:]), "dtype": str(arr.dtype)}
             for name, arr in arrays.items()

@@ -12,6 +12,8 @@ from drift_envs.errors import InvalidArgumentError
 
 #: The per-step arrays besides the observations, and the dtype each is stored with.
 STEP_ARRAYS = {"actions": np.float32, "rewards": np.float64, "is_expert_label": np.bool_}
+#: Where the per-step values of the env's info are stored: ``info/<key>``.
+INFO_PREFIX = "info/"
 
 
 @dataclass
@@ -26,6 +28,9 @@ class Episode:
         is_expert_label: ``(T,)`` bool, whether ``actions[t]`` is the expert's.
         success: whether the episode reached its goal.
         attrs: JSON-serialisable facts about the episode (seed, source, ...).
+        infos: numeric values of the env's info, one ``(T,)`` array per key, each value the
+            one that describes observation ``t`` (``object_pixels``, ``target_pixels``:
+            what the arm camera's image ``t`` shows); empty when none were recorded.
     """
 
     observations: dict[str, np.ndarray]
@@ -34,20 +39,28 @@ class Episode:
     is_expert_label: np.ndarray
     success: bool
     attrs: dict[str, Any] = field(default_factory=dict)
+    infos: dict[str, np.ndarray] = field(default_factory=dict)
 
     def __len__(self) -> int:
         return int(np.shape(self.actions)[0])
 
     def arrays(self) -> dict[str, np.ndarray]:
-        """Every per-step array under its storage name (``observations/...`` and the rest)."""
+        """Every per-step array under its storage name (``observations/...``, ``info/...``
+        and the rest)."""
         out = {f"observations/{key}": value for key, value in self.observations.items()}
         out.update(actions=self.actions, rewards=self.rewards, is_expert_label=self.is_expert_label)
+        out.update({f"{INFO_PREFIX}{key}": value for key, value in self.infos.items()})
         return out
 
     def validated(self) -> Episode:
         """This episode with its arrays in their stored dtypes; a clear error if malformed."""
         if not self.observations:
             raise InvalidArgumentError("episode has no observations")
+        for key in self.infos:
+            if not isinstance(key, str) or not key or "/" in key:
+                raise InvalidArgumentError(
+                    f"episode infos keys must be non-empty names without '/', got {key!r}"
+                )
         steps = len(self)
         if steps < 1:
             raise InvalidArgumentError("episode has no steps (actions has length 0)")
@@ -73,7 +86,8 @@ class Episode:
             raise InvalidArgumentError(
                 f"actions must have shape (T, action_dim), got {arrays['actions'].shape}"
             )
-        for name in ("rewards", "is_expert_label"):
+        infos = [f"{INFO_PREFIX}{key}" for key in self.infos]
+        for name in ("rewards", "is_expert_label", *infos):
             if arrays[name].ndim != 1:
                 shape = arrays[name].shape
                 raise InvalidArgumentError(f"{name!r} must have shape (T,), got {shape}")
@@ -88,6 +102,7 @@ class Episode:
             is_expert_label=arrays["is_expert_label"],
             success=bool(self.success),
             attrs=dict(self.attrs),
+            infos={key: arrays[f"{INFO_PREFIX}{key}"] for key in sorted(self.infos)},
         )
 
 

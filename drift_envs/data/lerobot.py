@@ -20,7 +20,10 @@ LeRobot feature                         dtype, shape        from the episode dat
 ``intervention``                        bool (1,)           ``is_expert_label``
 ======================================  ==================  ==================================
 
-Only the observations the dataset holds are exported. ``intervention`` has the meaning
+Only the observations the dataset holds are exported. The per-step ``info/...`` arrays
+(``object_pixels``, ``target_pixels``: what the camera image shows of the object and target)
+are not: they are measurements for analysis, not observations a LeRobot policy may use, and
+LeRobot has no feature for them. ``intervention`` has the meaning
 LeRobot's DAgger rollouts give it (``lerobot-rollout --strategy.type=dagger``): the frame's
 action is the expert's correction rather than the policy's own. Every step of a demonstration
 is the expert's, so a demonstration dataset is all True. The ``task`` of every frame is the
@@ -37,6 +40,7 @@ from typing import Any
 import numpy as np
 
 from drift_envs.data.dataset import EpisodeDataset
+from drift_envs.data.episode import INFO_PREFIX
 from drift_envs.errors import InvalidArgumentError, MissingDependencyError
 
 try:
@@ -87,6 +91,8 @@ def lerobot_features(
     features: dict[str, dict] = {}
     for name, spec in schema.items():
         shape = tuple(spec["shape"])
+        if name.startswith(INFO_PREFIX):
+            continue  # the visibility counts are not exported (see the module docstring)
         if name == "observations/agent_pos":
             features[STATE] = {"dtype": "float32", "shape": shape, "names": facts["state_names"]}
         elif name == "observations/environment_state":

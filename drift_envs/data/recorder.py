@@ -9,6 +9,7 @@ import numpy as np
 
 from drift_envs.data.episode import Episode, flatten_observation
 from drift_envs.errors import InvalidArgumentError
+from drift_envs.visibility import VISIBILITY_KEYS
 
 
 class EpisodeRecorder:
@@ -17,7 +18,10 @@ class EpisodeRecorder:
 
     Besides the env's own observation it records ``agent_pos`` and ``environment_state`` of
     every step (read from the simulator when ``obs_type`` leaves them out), so pixel and
-    state policies can learn from the same data::
+    state policies can learn from the same data, and the visibility counts of the info
+    (``object_pixels``, ``target_pixels``) where the env reports them, as
+    :attr:`Episode.infos`: step ``t``'s are those of the info that came with observation
+    ``t`` (the reset's for ``t = 0``, step ``t - 1``'s after)::
 
         recorder = EpisodeRecorder(env)
         obs, info = recorder.reset(seed=0)
@@ -35,8 +39,9 @@ class EpisodeRecorder:
                 f"{type(env.unwrapped).__name__}"
             )
         self.env = env
-        self._steps: list[tuple[dict[str, np.ndarray], np.ndarray, float, bool]] = []
+        self._steps: list[tuple[dict[str, np.ndarray], np.ndarray, float, bool, dict]] = []
         self._obs: dict[str, np.ndarray] | None = None
+        self._seen: dict[str, float] = {}  # the recorded info values of self._obs
         self.terminated = self.truncated = False
         self.info: dict[str, Any] = {}
 
@@ -53,6 +58,7 @@ class EpisodeRecorder:
         obs, info = self.env.reset(**kwargs)
         self._steps = []
         self._obs = self._record_observation(obs)
+        self._seen = _recorded_info(info)
         self.terminated = self.truncated = False
         self.info = info
         return obs, info
@@ -72,8 +78,9 @@ class EpisodeRecorder:
             raise InvalidArgumentError("the episode has ended; call reset()")
         stored = np.array(action if label is None else label, dtype=np.float32)
         obs, reward, terminated, truncated, info = self.env.step(action)
-        self._steps.append((self._obs, stored, float(reward), bool(is_expert_label)))
+        self._steps.append((self._obs, stored, float(reward), bool(is_expert_label), self._seen))
         self._obs = self._record_observation(obs)
+        self._seen = _recorded_info(info)
         self.terminated, self.truncated, self.info = bool(terminated), bool(truncated), info
         return obs, reward, terminated, truncated, info
 
@@ -93,6 +100,7 @@ class EpisodeRecorder:
                 "truncated": self.truncated,
                 **(attrs or {}),
             },
+            infos={k: np.array([s[4][k] for s in self._steps]) for k in self._steps[0][4]},
         )
 
     def _record_observation(self, obs: dict) -> dict[str, np.ndarray]:
@@ -100,3 +108,8 @@ class EpisodeRecorder:
         for key, value in self.env.unwrapped.state_observation().items():
             flat.setdefault(key, value)
         return flat
+
+
+def _recorded_info(info: dict[str, Any]) -> dict[str, float]:
+    """The values of ``info`` that an episode records per step: the visibility counts."""
+    return {key: info[key] for key in VISIBILITY_KEYS if key in info}

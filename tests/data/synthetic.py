@@ -16,12 +16,13 @@ ENV_ID = "DriftMVS-PickPlace-v0"
 
 
 def synthetic_episode(
-    index: int, image_size: tuple[int, int] = (80, 80), steps: int = 0
+    index: int, image_size: tuple[int, int] = (80, 80), steps: int = 0, infos: bool = False
 ) -> Episode:
-    """Episode ``index``: random but reproducible content of every stored kind."""
+    """Episode ``index``: random but reproducible content of every stored kind (the
+    visibility counts of ``infos`` only when asked, as a dataset recorded without them)."""
     rng = np.random.default_rng(index)
     steps = steps or 150 + 17 * (index % 5)
-    return Episode(
+    episode = Episode(
         observations={
             "agent_pos": rng.normal(size=(steps, 10)).astype(np.float32),
             "environment_state": rng.normal(size=(steps, 7)).astype(np.float32),
@@ -33,6 +34,12 @@ def synthetic_episode(
         success=bool(index % 3),
         attrs={"seed": index, "source": {"kind": "synthetic", "tags": [index, "x"]}},
     )
+    if infos:
+        episode.infos = {
+            "object_pixels": rng.integers(0, 200, steps),
+            "target_pixels": rng.integers(0, 9216, steps),
+        }
+    return episode
 
 
 def assert_episode_equal(got: Episode, want: Episode) -> None:
@@ -41,6 +48,8 @@ def assert_episode_equal(got: Episode, want: Episode) -> None:
     pairs = [(got.observations[k], want.observations[k]) for k in want.observations]
     pairs += [(got.actions, want.actions), (got.rewards, want.rewards)]
     pairs += [(got.is_expert_label, want.is_expert_label)]
+    assert got.infos.keys() == want.infos.keys()
+    pairs += [(got.infos[k], want.infos[k]) for k in want.infos]
     for a, b in pairs:
         assert a.dtype == b.dtype and a.shape == b.shape
         np.testing.assert_array_equal(a, b)

@@ -81,6 +81,18 @@ def test_round_trip_is_exact(tmp_path):
         (lambda e: setattr(e, "attrs", {"when": object()}), "JSON-serialisable"),
         (lambda e: setattr(e, "actions", e.actions[:0]), "no steps"),
         (lambda e: setattr(e, "observations", {}), "no observations"),
+        (lambda e: e.infos.__setitem__("object_pixels", np.ones(19)), "'info/object_pixels' must"),
+        (
+            lambda e: e.infos.__setitem__("object_pixels", np.ones((20, 2))),
+            r"must have shape \(T,\)",
+        ),
+        (
+            lambda e: e.infos.__setitem__("seen", np.array(["x"] * 20)),
+            "'info/seen' must be numeric",
+        ),
+        (lambda e: e.infos.__setitem__("seen", np.full(20, np.inf)), "'info/seen' has non-finite"),
+        (lambda e: e.infos.__setitem__("a/b", np.ones(20)), "infos keys must be non-empty names"),
+        (lambda e: e.infos.pop("target_pixels"), r"'info/target_pixels' is None in the episode"),
         (
             lambda e: e.observations.__setitem__("pixels/viewpoint", np.zeros((20, 9, 9, 3), "u1")),
             r"'observations/pixels/viewpoint' is \{'shape': \[9, 9, 3\]",
@@ -89,8 +101,8 @@ def test_round_trip_is_exact(tmp_path):
 )
 def test_bad_episodes_are_rejected_and_leave_the_dataset_as_it_was(tmp_path, change, message):
     path = tmp_path / "demos.zarr"
-    _make(path, [synthetic_episode(0, image_size=(8, 8), steps=20)])
-    bad = synthetic_episode(1, image_size=(8, 8), steps=20)
+    _make(path, [synthetic_episode(0, image_size=(8, 8), steps=20, infos=True)])
+    bad = synthetic_episode(1, image_size=(8, 8), steps=20, infos=True)
     change(bad)
     with EpisodeDataset.open(path, mode="a") as dataset:
         with pytest.raises(InvalidArgumentError, match=message):
@@ -98,6 +110,37 @@ def test_bad_episodes_are_rejected_and_leave_the_dataset_as_it_was(tmp_path, cha
         assert len(dataset) == 1
     assert len(_groups(path)) == 1
     assert len(EpisodeDataset.open(path)) == 1
+
+
+def test_info_arrays_round_trip_and_older_datasets_load_without_them(tmp_path):
+    path = tmp_path / "demos.zarr"
+    episodes = [synthetic_episode(i, image_size=(8, 8), steps=30 + i, infos=True) for i in range(2)]
+    _make(path, episodes)
+    dataset = EpisodeDataset.open(path)
+    assert dataset.schema["info/object_pixels"] == {"shape": [], "dtype": "int64"}
+    assert {"info/object_pixels", "info/target_pixels"} <= set(dataset[0].names)
+    for reader, episode in zip(dataset, episodes, strict=True):
+        loaded = reader.load()
+        assert_episode_equal(loaded, episode)
+        assert set(loaded.observations) == set(episode.observations)  # no info among them
+    np.testing.assert_array_equal(
+        dataset.read(1, "info/object_pixels", 3, 9), episodes[1].infos["object_pixels"][3:9]
+    )
+    np.testing.assert_array_equal(
+        dataset.concatenate("info/target_pixels"),
+        np.concatenate([e.infos["target_pixels"] for e in episodes]),
+    )
+
+    # A dataset recorded without them: no info arrays, episodes load with empty infos, and
+    # an episode that has them is stored in the dataset's format (a resumed older run).
+    old = tmp_path / "old.zarr"
+    _make(old, [synthetic_episode(0, image_size=(8, 8), steps=12)])
+    with EpisodeDataset.open(old, mode="a") as dataset:
+        dataset.append(synthetic_episode(1, image_size=(8, 8), steps=13, infos=True))
+    dataset = EpisodeDataset.open(old)
+    assert not any(name.startswith("info/") for name in dataset.schema)
+    assert [reader.load().infos for reader in dataset] == [{}, {}]
+    assert_episode_equal(dataset[1].load(), synthetic_episode(1, image_size=(8, 8), steps=13))
 
 
 def test_one_writer_and_clear_errors(tmp_path):

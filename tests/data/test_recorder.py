@@ -9,6 +9,7 @@ import pytest
 import drift_envs
 from drift_envs.data import EpisodeDataset, EpisodeRecorder, flatten_observation
 from drift_envs.errors import InvalidArgumentError
+from drift_envs.visibility import IN_VIEW_PIXELS
 from tests.data.synthetic import assert_episode_equal
 
 
@@ -22,10 +23,11 @@ def test_recorded_expert_episode_round_trips_through_the_dataset(tmp_path, env_i
     obs, _ = recorder.reset(seed=2)
     state_obs, _ = state_env.reset(seed=2)
     expert.reset()
-    shown, states, labels = [], [], []
+    shown, states, labels, seen = [], [], [], []
     while not recorder.done and len(recorder) < 60:
         shown.append(flatten_observation(obs))
         states.append(state_obs)
+        seen.append(env.unwrapped.visible_pixels())  # what image t shows, counted afresh
         label = expert.act()
         noisy = np.clip(label + 0.01, -1, 1).astype(np.float32)
         obs, *_ = recorder.step(noisy, label=label, is_expert_label=len(recorder) % 2 == 0)
@@ -44,13 +46,45 @@ def test_recorded_expert_episode_round_trips_through_the_dataset(tmp_path, env_i
         )
     np.testing.assert_array_equal(episode.actions, np.array(labels))
     np.testing.assert_array_equal(episode.is_expert_label, np.arange(60) % 2 == 0)
+    # The visibility counts of step t describe observation t (the reset's info, then each
+    # step's): the counts change along the episode, so a shift by one step would show.
+    assert set(episode.infos) == {"object_pixels", "target_pixels"}
+    for key in episode.infos:
+        np.testing.assert_array_equal(episode.infos[key], [counts[key] for counts in seen])
+    assert np.count_nonzero(np.diff(episode.infos["object_pixels"])) > 10
 
     path = tmp_path / "demos.zarr"
     with EpisodeDataset.create(path, env_id=env_id, env_kwargs=kwargs) as dataset:
         dataset.append(episode)
-    assert_episode_equal(EpisodeDataset.open(path)[0].load(), episode.validated())
+    stored = EpisodeDataset.open(path)
+    assert_episode_equal(stored[0].load(), episode.validated())
+    assert stored.schema["info/object_pixels"] == {"shape": [], "dtype": "int64"}
     env.close()
     state_env.close()
+
+
+def test_state_observations_record_no_counts_unless_visibility_is_on():
+    """A state env counts no pixels (no info arrays recorded); with ``visibility=True`` it
+    does: the reset's info and each step's but the last (which comes with the observation
+    after the last action, one the episode does not store)."""
+    env = gym.make("DriftMVS-PickPlace-v0", obs_type="state", max_episode_steps=5)
+    recorder = EpisodeRecorder(env)
+    recorder.reset(seed=0)
+    while not recorder.done:
+        recorder.step(np.zeros(10, np.float32))
+    assert recorder.episode().infos == {}
+    env = gym.make("DriftMVS-Occluded-v0", obs_type="state", visibility=True)
+    expert = drift_envs.make_expert(env)
+    recorder = EpisodeRecorder(env)
+    _, info = recorder.reset(seed=1)
+    expert.reset()
+    infos = [info]
+    for _ in range(40):
+        infos.append(recorder.step(expert.act())[4])
+    episode = recorder.episode()
+    for key in ("object_pixels", "target_pixels"):
+        np.testing.assert_array_equal(episode.infos[key], [i[key] for i in infos[:-1]])
+    assert episode.infos["object_pixels"][0] < IN_VIEW_PIXELS <= episode.infos["object_pixels"][-1]
 
 
 def test_recorder_refuses_misuse():
