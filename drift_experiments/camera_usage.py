@@ -9,6 +9,14 @@ camera travel per 100 steps (m), the mean distance of the camera from where it s
 episode (m), and the share of steps where it moved more than 1 mm. Demonstrations (the expert
 alone) give the reference. It also sums the gate's per-episode statistics
 (``fired_by_cosine``, ``fired_by_distance``, ``gate_checks``) recorded in the episodes' attrs.
+
+Where the dataset recorded what the camera showed (``info/object_pixels`` and
+``info/target_pixels``: pixels of the object and of the target in image ``t``, recorded with
+pixel observations), each controller's figures also have, over every step ``t`` it acted at
+(the image it acted on): ``object_in_view``, the share of steps with the object in view (at
+least ``drift_envs.visibility.IN_VIEW_PIXELS`` pixels), ``object_pixels_mean``, and the same
+two for the target (``target_in_view``, ``target_pixels_mean``). A dataset without them
+(state observations, or recorded before they were) gives figures without these keys.
 """
 
 from __future__ import annotations
@@ -23,6 +31,8 @@ import tyro
 
 CAMERA = slice(6, 9)  # camera_x, camera_y, camera_z in the reduced_ee / agent_pos layout
 MOVED = 1e-3  # m: a step that moves the camera more than this counts as a move
+#: The recorded pixel counts, and the name each one's figures carry.
+VIEWS = {"info/object_pixels": "object", "info/target_pixels": "target"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,6 +63,8 @@ class Usage:
     travel_m: float = 0.0
     moving_steps: int = 0
     distance_from_start_m: float = 0.0  # summed over steps; divided in summary()
+    # Per recorded count ("object", "target"): [steps, steps in view, pixels summed].
+    views: dict[str, list[int]] = dataclasses.field(default_factory=dict)
 
     def add(self, cam: np.ndarray, mine: np.ndarray) -> None:
         """Count the moves ``cam[t] -> cam[t + 1]`` for the steps ``t`` where ``mine[t]``."""
@@ -63,14 +75,29 @@ class Usage:
         self.moving_steps += int((moves[mask] > MOVED).sum())
         self.distance_from_start_m += float(np.linalg.norm(cam[:-1] - cam[0], axis=1)[mask].sum())
 
+    def add_view(self, name: str, pixels: np.ndarray, mine: np.ndarray) -> None:
+        """Count what image ``t`` showed of ``name`` for the steps ``t`` where ``mine[t]``."""
+        from drift_envs.visibility import IN_VIEW_PIXELS
+
+        counts = np.asarray(pixels, dtype=np.int64)[mine]
+        view = self.views.setdefault(name, [0, 0, 0])
+        view[0] += counts.size
+        view[1] += int(np.count_nonzero(counts >= IN_VIEW_PIXELS))
+        view[2] += int(counts.sum())
+
     def summary(self) -> dict[str, float | int]:
         n = max(self.steps, 1)
-        return {
+        figures: dict[str, float | int] = {
             "steps": self.steps,
             "travel_m_per_100_steps": 100.0 * self.travel_m / n,
             "mean_distance_from_start_m": self.distance_from_start_m / n,
             "moving_share": self.moving_steps / n,
         }
+        for name, (steps, in_view, pixels) in self.views.items():
+            if steps:  # a controller that never acted has no share to report
+                figures[f"{name}_in_view"] = in_view / steps
+                figures[f"{name}_pixels_mean"] = pixels / steps
+        return figures
 
 
 def usage(path: Path) -> dict[str, dict[str, float | int]]:
@@ -81,15 +108,24 @@ def usage(path: Path) -> dict[str, dict[str, float | int]]:
     learner, expert = Usage(), Usage()
     gate = {"episodes": 0, "gate_checks": 0, "fired_by_cosine": 0, "fired_by_distance": 0}
     with EpisodeDataset.open(path) as dataset:
+        views = {name: what for name, what in VIEWS.items() if name in dataset.schema}
         for episode in dataset:
             cam = camera_positions(episode.observation("agent_pos"))
             labels = np.asarray(episode.read("is_expert_label"), dtype=bool)
             learner.add(cam, ~labels)
             expert.add(cam, labels)
+            for name, what in views.items():
+                pixels = episode.read(name)
+                learner.add_view(what, pixels, ~labels)
+                expert.add_view(what, pixels, labels)
             gate["episodes"] += 1
             for key in ("gate_checks", "fired_by_cosine", "fired_by_distance"):
                 gate[key] += int(episode.attrs.get(key, 0))
     return {"learner": learner.summary(), "expert": expert.summary(), "gate": gate}
+
+
+def _cell(figures: dict[str, float | int], key: str, digits: int) -> str:
+    return f"{figures[key]:.{digits}f}" if key in figures else "-"
 
 
 def camera_usage(args: CameraUsageSettings) -> dict[str, dict[str, dict[str, float | int]]]:
@@ -106,6 +142,16 @@ def camera_usage(args: CameraUsageSettings) -> dict[str, dict[str, dict[str, flo
                 travel, away = f["travel_m_per_100_steps"], f["mean_distance_from_start_m"]
                 print(f"| {data} | {who} | {f['steps']} | {travel:.3f} | {away:.3f} | "
                       f"{f['moving_share']:.2f} |")  # fmt: skip
+    seen = [(data, who, figures[who]) for data, figures in report.items()
+            for who in ("learner", "expert") if "object_in_view" in figures[who]]  # fmt: skip
+    if seen:
+        print("\n| data | controller | object in view | object pixels (mean) | target in view"
+              " | target pixels (mean) |")  # fmt: skip
+        print("|---|---|---|---|---|---|")
+        for data, who, f in seen:
+            cells = [_cell(f, f"{what}_{field}", digits) for what in ("object", "target")
+                     for field, digits in (("in_view", 2), ("pixels_mean", 1))]  # fmt: skip
+            print(f"| {data} | {who} | {' | '.join(cells)} |")
     gate = report["online"]["gate"]
     print(f"gate: {gate['gate_checks']} checks in {gate['episodes']} online episodes; fired "
           f"by the cosine {gate['fired_by_cosine']}, by the distance "

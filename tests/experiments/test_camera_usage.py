@@ -1,12 +1,16 @@
-"""The camera-usage report: camera travel counted for whoever acted, in metres."""
+"""The camera-usage report: camera travel counted for whoever acted, in metres, and what the
+camera showed of the object and the target where the dataset recorded it."""
 
 from __future__ import annotations
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
-from drift_envs.data import Episode, EpisodeDataset
+import drift_envs
+from drift_envs.data import Episode, EpisodeDataset, EpisodeRecorder
 from drift_envs.spaces import AGENT_POS
+from drift_envs.visibility import IN_VIEW_PIXELS
 from drift_experiments.camera_usage import CameraUsageSettings, camera_usage
 
 STEPS = 21
@@ -54,3 +58,38 @@ def test_travel_is_split_by_controller_and_in_metres(tmp_path):
     assert report["gate"] == {
         "episodes": 2, "gate_checks": 14, "fired_by_cosine": 2, "fired_by_distance": 4
     }  # fmt: skip
+    for figures in (learner, expert):  # no pixel counts recorded: no visibility figures
+        assert not any("in_view" in key or "pixels" in key for key in figures)
+
+
+def test_visibility_of_a_recorded_run_is_split_by_controller(tmp_path, capsys):
+    """A real episode of the occluded task at 96 x 96 pixels, the expert driving: the first
+    20 steps are attributed to the learner (the cube behind the wall for most of them), the
+    rest to the expert. The figures are those of counts made afresh at every step."""
+    env = gym.make("DriftMVS-Occluded-v0", obs_type="pixels_agent_pos", max_episode_steps=60)
+    expert = drift_envs.make_expert(env)
+    recorder = EpisodeRecorder(env)
+    recorder.reset(seed=0)
+    expert.reset()
+    counts = []
+    while not recorder.done:
+        counts.append(env.unwrapped.visible_pixels())
+        recorder.step(expert.act(), is_expert_label=len(recorder) >= 20)
+    env.close()
+    run = tmp_path / "run"
+    with EpisodeDataset.create(run / "online.zarr", env_id="DriftMVS-Occluded-v0") as data:
+        data.append(recorder.episode())
+    settings = CameraUsageSettings(run=str(run), demos=str(run / "online.zarr"))
+    report = camera_usage(settings)
+    labels = np.arange(60) >= 20
+    for who, mine in (("learner", ~labels), ("expert", labels)):
+        figures = report["online"][who]
+        for what in ("object", "target"):
+            pixels = np.array([c[f"{what}_pixels"] for c in counts])[mine]
+            assert figures[f"{what}_in_view"] == np.mean(pixels >= IN_VIEW_PIXELS), (who, what)
+            assert figures[f"{what}_pixels_mean"] == pytest.approx(pixels.mean()), (who, what)
+    assert 0 < report["online"]["learner"]["object_in_view"] < 0.5  # hidden, then seen
+    assert report["online"]["expert"]["object_in_view"] > 0.9
+    assert report["demonstrations"] == report["online"]
+    table = capsys.readouterr().out
+    assert "| object in view |" in table and "| online | learner | " in table
