@@ -343,7 +343,7 @@ class DaggerRunner:
             self._eval_envs, actor_for, eval_seeds, self.obs_names, self.policy.obs_horizon,
             self._eval_envs.num_envs, self.world,
         )  # fmt: skip
-        return {
+        figures = {
             "eval_success_rate": result.success_rate,
             **duration_fields(result.durations, result.successes, "eval_"),
             "eval_split": cfg.eval_split,
@@ -351,6 +351,10 @@ class DaggerRunner:
             "eval_successes": [bool(s) for s in result.successes],
             "eval_durations": [int(d) for d in result.durations],
         }
+        if result.object_in_view is not None:  # the envs count what the camera shows
+            figures["eval_object_in_view"] = result.object_in_view
+            figures["eval_object_pixels_mean"] = result.object_pixels_mean
+        return figures
 
     # -- the two phases -----------------------------------------------------------------
 

@@ -15,6 +15,12 @@ ways, named apart:
 - ``eval_duration_success_mean`` / ``_std``: over the successful episodes only (None when
   none succeeded).
 
+Where the evaluation envs report ``object_pixels`` (the MVS environments with pixel
+observations), the line also has ``eval_object_in_view``, the share of the learner's
+evaluation steps with the object in view (at least 20 pixels of it in the image it acted on),
+and ``eval_object_pixels_mean``, the object's mean pixel count over those steps; lines of
+evaluations without the counts have neither key.
+
 Standard deviations here and in the tables are sample standard deviations (``ddof=1``; None
 for fewer than two values).
 

@@ -13,6 +13,8 @@ acts for ``takeover_steps`` steps (its actions are executed and recorded as expe
 then the learner re-plans from the current observations. Every step is recorded, whoever
 acted, with ``is_expert_label`` saying whose action it was: the learner's steps are kept as
 observation history for the windows that follow them (their actions are never targets).
+The info values of :data:`~drift_policy.dagger.store.RECORDED_INFO` are recorded with each
+observation where the env reports them (``RolloutEpisode.infos``).
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ import numpy as np
 
 from drift_policy.dagger.gate import ExpertGate, GateDecision
 from drift_policy.dagger.history import ObservationHistory, batch_of_one, flatten_observation
-from drift_policy.dagger.store import RolloutEpisode
+from drift_policy.dagger.store import RECORDED_INFO, RolloutEpisode
 
 Mode = Literal["expert", "gated", "learner"]
 MODES = ("expert", "gated", "learner")
@@ -76,7 +78,8 @@ class RolloutConfig:
 
 class _Recorder:
     """Steps one env from its reset and keeps every step: observation ``t``, the action
-    executed at ``t``, the reward that followed and whether the action was the expert's."""
+    executed at ``t``, the reward that followed, whether the action was the expert's and the
+    recorded info values that came with observation ``t``."""
 
     def __init__(
         self,
@@ -93,7 +96,7 @@ class _Recorder:
         self.obs = flatten_observation(obs)
         self.history = ObservationHistory(config.obs_horizon)
         self.history.reset(batch_of_one(self.obs))
-        self.steps: list[tuple[dict[str, np.ndarray], np.ndarray, float, bool]] = []
+        self.steps: list[tuple[dict[str, np.ndarray], np.ndarray, float, bool, dict]] = []
         self.terminated = self.truncated = False
         if on_step is not None:
             on_step(env)
@@ -109,8 +112,9 @@ class _Recorder:
 
     def step(self, action: np.ndarray, label: bool) -> None:
         action = np.asarray(action, dtype=np.float32)
+        seen = _recorded_info(self.info)  # the info that came with self.obs
         obs, reward, terminated, truncated, self.info = self.env.step(action)
-        self.steps.append((self.obs, action, float(reward), label))
+        self.steps.append((self.obs, action, float(reward), label, seen))
         self.terminated, self.truncated = bool(terminated), bool(truncated)
         self.obs = flatten_observation(obs)
         self.history.push(batch_of_one(self.obs))
@@ -132,7 +136,13 @@ class _Recorder:
                 "truncated": self.truncated,
                 **gate,
             },
+            infos={k: np.array([s[4][k] for s in self.steps]) for k in self.steps[0][4]},
         )
+
+
+def _recorded_info(info: Mapping[str, Any]) -> dict[str, Any]:
+    """The values of ``info`` that a rollout records per step (:data:`RECORDED_INFO`)."""
+    return {key: info[key] for key in RECORDED_INFO if key in info}
 
 
 @dataclasses.dataclass

@@ -4,7 +4,9 @@ The loop reads demonstrations from an :class:`EpisodeSource` and appends its onl
 to an :class:`EpisodeStore`. ``drift_envs.data.EpisodeDataset`` satisfies both protocols
 (its ``append`` takes any object with an episode's fields, such as :class:`RolloutEpisode`),
 and any other store can be adapted in a few lines. Arrays are named as the dataset names
-them: ``"actions"``, ``"is_expert_label"``, ``"rewards"``, ``"observations/<key>"``.
+them: ``"actions"``, ``"is_expert_label"``, ``"rewards"``, ``"observations/<key>"`` and, where
+the env's info reports them, ``"info/<key>"`` for the keys of :data:`RECORDED_INFO` (the
+training reads none of these).
 """
 
 from __future__ import annotations
@@ -13,6 +15,10 @@ import dataclasses
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
+
+#: The info keys a rollout records per step where the env reports them: how many pixels of
+#: the object and of the target the camera image shows (the MVS environments' visibility).
+RECORDED_INFO = ("object_pixels", "target_pixels")
 
 
 @runtime_checkable
@@ -48,7 +54,9 @@ class RolloutEpisode:
     action executed at ``t``, which is the expert's label where ``is_expert_label[t]``.
 
     The fields are those of ``drift_envs.data.Episode``, so an ``EpisodeDataset`` stores it
-    as is. ``attrs`` carries the seed, the mode and the intervention counts.
+    as is. ``attrs`` carries the seed, the mode and the intervention counts; ``infos`` the
+    values of :data:`RECORDED_INFO` that the env reported, step ``t``'s from the info that
+    came with observation ``t``.
     """
 
     observations: dict[str, np.ndarray]
@@ -57,6 +65,7 @@ class RolloutEpisode:
     is_expert_label: np.ndarray
     success: bool
     attrs: dict[str, Any] = dataclasses.field(default_factory=dict)
+    infos: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
 
     def __len__(self) -> int:
         return int(self.actions.shape[0])

@@ -1,5 +1,6 @@
 """Gated rollouts in the real pick-and-place env: who acted at each step, label accounting,
-and that only expert-labelled steps become training targets."""
+that only expert-labelled steps become training targets, and the visibility counts recorded
+with each step."""
 
 from __future__ import annotations
 
@@ -8,7 +9,10 @@ import numpy as np
 import pytest
 
 import drift_envs
-from drift_policy.dagger import ExpertGate, RolloutConfig, WindowSampler, run_rollout
+from drift_envs.data import EpisodeDataset
+from drift_envs.visibility import IN_VIEW_PIXELS, VISIBILITY_KEYS
+from drift_policy.dagger import ExpertGate, RolloutConfig, WindowSampler, evaluation, run_rollout
+from drift_policy.dagger.store import RECORDED_INFO
 
 NAMES = {"agent_pos": "agent_pos", "environment_state": "environment_state"}
 
@@ -133,3 +137,39 @@ def test_expert_mode_labels_every_step_and_learner_mode_none():
     with pytest.raises(ValueError, match="mode must be"):
         run_rollout(env, 0, "teleop", config, actor=still)  # type: ignore[arg-type]
     env.close()
+
+
+def test_rollouts_record_the_counts_of_the_image_each_action_was_chosen_from(tmp_path):
+    """The occluded task's cube comes into view as the expert looks: the counts change along
+    the rollout, and step ``t``'s are those of the state after ``t`` steps, counted afresh
+    (``on_step`` runs after the reset and after every step)."""
+    env = gym.make("DriftMVS-Occluded-v0", obs_type="state", visibility=True,
+                   max_episode_steps=50)  # fmt: skip
+    seen: list[dict[str, int]] = []
+    config = RolloutConfig(obs_names=NAMES, obs_horizon=2)
+    episode = run_rollout(
+        env, 1, "expert", config, expert=drift_envs.make_expert(env),
+        on_step=lambda e: seen.append(e.unwrapped.visible_pixels()),
+    )  # fmt: skip
+    assert len(episode) == 50 and len(seen) == 51
+    assert set(episode.infos) == set(RECORDED_INFO)
+    for key in RECORDED_INFO:
+        np.testing.assert_array_equal(episode.infos[key], [counts[key] for counts in seen[:-1]])
+    pixels = episode.infos["object_pixels"]
+    assert pixels[0] < IN_VIEW_PIXELS <= pixels[-1]  # hidden at first, then seen
+    with EpisodeDataset.create(tmp_path / "online.zarr", env_id="DriftMVS-Occluded-v0") as store:
+        store.append(episode)
+    np.testing.assert_array_equal(store.read(0, "info/object_pixels"), pixels)
+    env.close()
+
+    plain = gym.make("DriftMVS-PickPlace-v0", obs_type="state", max_episode_steps=5)
+    learner = run_rollout(plain, 0, "learner", config, actor=lambda obs: obs["agent_pos"][:, -1:])
+    assert learner.infos == {}  # a state env counts nothing
+    plain.close()
+
+
+def test_the_policy_side_names_the_environments_visibility_keys_and_threshold():
+    """drift_policy does not import the environments: its copies must agree with them."""
+    assert tuple(VISIBILITY_KEYS) == RECORDED_INFO
+    assert evaluation.OBJECT_PIXELS in VISIBILITY_KEYS
+    assert evaluation.IN_VIEW_PIXELS == IN_VIEW_PIXELS

@@ -105,6 +105,8 @@ def test_smoke_preset_runs_every_algorithm(out, tmp_path, algo, capsys):
         assert len(r["eval_successes"]) == preset.eval_episodes
         assert r["eval_success_rate"] == np.mean(r["eval_successes"])
         assert r["eval_duration_all_mean"] == pytest.approx(np.mean(r["eval_durations"]))
+        assert "eval_object_in_view" not in r  # state observations count no pixels
+    assert not any(name.startswith("info/") for name in store.schema)
 
     # The summary agrees with the metrics, and is the file on disk.
     assert summary["algo"] == algo
@@ -147,8 +149,18 @@ def test_pixel_observations_through_the_loop(out, tmp_path, algo):
     assert frames.std() > 0  # real images, not blanks
     demos = EpisodeDataset.open(demo_cache(out, "pick_place-pixels_agent_pos-16px-2-max48"))
     assert demos[0].observation("pixels/viewpoint").shape[1:] == (16, 16, 3)
+    # What the camera showed is recorded with every step, online and in the demonstrations.
+    for data in (store, demos):
+        for i in range(2):
+            pixels = data.read(i, "info/object_pixels")
+            assert pixels.shape == (data.lengths[i],) and pixels.max() > 0
+            assert data.read(i, "info/target_pixels").shape == (data.lengths[i],)
     records = list(read_metrics(run_dir / "metrics.jsonl"))
     assert all(np.isfinite(r["loss"]) for r in records) and len(records) == 4
+    evals = [r for r in records if "eval_success_rate" in r]
+    assert len(evals) == 3
+    for r in evals:  # the learner's evaluation steps with the object in view
+        assert 0.0 <= r["eval_object_in_view"] <= 1.0 and r["eval_object_pixels_mean"] > 0
     # The policy read the image: its checkpoint holds the image encoder's weights.
     weights = torch.load(run_dir / "checkpoint.pt", weights_only=False)["trainer"]["policy"]
     assert any(".viewpoint." in name or "image" in name for name in weights)
