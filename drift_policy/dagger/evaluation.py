@@ -106,8 +106,8 @@ class _ObjectView:
         self.pixels = np.zeros(n, dtype=np.int64)
 
     def add(self, info: Mapping[str, np.ndarray], counted: np.ndarray) -> None:
-        """Count the observations that come with ``info`` for the sub-envs ``counted``
-        (those whose sub-env reported a count: the vector env's ``_object_pixels`` mask)."""
+        """Count the observations that come with ``info`` for the sub-envs ``counted`` whose
+        info has a count (the vector env's ``_object_pixels`` mask)."""
         if OBJECT_PIXELS not in info:
             return
         pixels = np.asarray(info[OBJECT_PIXELS], dtype=np.int64)

@@ -5,8 +5,8 @@ to an :class:`EpisodeStore`. ``drift_envs.data.EpisodeDataset`` satisfies both p
 (its ``append`` takes any object with an episode's fields, such as :class:`RolloutEpisode`),
 and any other store can be adapted in a few lines. Arrays are named as the dataset names
 them: ``"actions"``, ``"is_expert_label"``, ``"rewards"``, ``"observations/<key>"`` and, where
-the env's info reports them, ``"info/<key>"`` for the keys of :data:`RECORDED_INFO` (the
-training reads none of these).
+the env's info reports them, ``"info/<key>"`` for the keys of :data:`RECORDED_INFO` (measured
+for analysis: the training reads no ``info/`` array).
 """
 
 from __future__ import annotations
