@@ -19,8 +19,8 @@ observation ``t`` (:attr:`Episode.infos`): the recorders keep the visibility cou
 (``object_pixels``, ``target_pixels``: what the arm camera's image ``t`` shows) where the env
 reports them. Datasets recorded without them have no ``info/`` arrays. The first episode sets
 the schema: a later episode must have every ``info/`` array the dataset has, and the ones it
-has beyond those are not stored (so a run begun before they were recorded resumes into a
-dataset of one format).
+has beyond those are not stored, with a warning (so a run begun before they were recorded
+resumes into a dataset of one format).
 
 **Atomic append.** An episode's arrays are written first, into a new group that the index
 does not name; then a new ``zarr.json`` is written to a temporary file, flushed to disk and
@@ -47,6 +47,7 @@ import json
 import os
 import secrets
 import shutil
+import warnings
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -163,6 +164,7 @@ class EpisodeDataset:
         """Use :meth:`create` or :meth:`open`."""
         self.path = path
         self.writable = writable
+        self._warned_dropped = False  # warn once per handle about info arrays not stored
         self._lock: int | None = None
         if writable:
             self._lock = os.open(path / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
@@ -371,7 +373,15 @@ class EpisodeDataset:
         arrays = episode.arrays()
         if self._record["schema"]:  # info arrays the dataset does not have are not stored
             have = self._record["schema"]
-            arrays = {n: a for n, a in arrays.items() if n in have or not n.startswith(INFO_PREFIX)}
+            dropped = sorted(n for n in arrays if n.startswith(INFO_PREFIX) and n not in have)
+            if dropped and not self._warned_dropped:
+                warnings.warn(
+                    f"{self.path}: the dataset was begun without {', '.join(dropped)}; "
+                    "these per-step values are not stored in it",
+                    stacklevel=2,
+                )
+                self._warned_dropped = True
+            arrays = {n: a for n, a in arrays.items() if n not in dropped}
         schema = {
             name: {"shape": list(arr.shape[1:]), "dtype": str(arr.dtype)}
             for name, arr in arrays.items()

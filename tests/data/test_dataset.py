@@ -135,7 +135,8 @@ def test_info_arrays_round_trip_and_older_datasets_load_without_them(tmp_path):
     # an episode that has them is stored in the dataset's format (a resumed older run).
     old = tmp_path / "old.zarr"
     _make(old, [synthetic_episode(0, image_size=(8, 8), steps=12)])
-    with EpisodeDataset.open(old, mode="a") as dataset:
+    warning = pytest.warns(UserWarning, match="begun without info/object_pixels, info/target")
+    with EpisodeDataset.open(old, mode="a") as dataset, warning:
         dataset.append(synthetic_episode(1, image_size=(8, 8), steps=13, infos=True))
     dataset = EpisodeDataset.open(old)
     assert not any(name.startswith("info/") for name in dataset.schema)
