@@ -295,9 +295,15 @@ PRESETS: dict[str, RunConfig] = {
 }
 
 # Where a preset differs by task: the paper's microwave runs 75 demonstrations and 35
-# bootstrapping epochs.
+# bootstrapping epochs. The occluded task from pixels learns little from 20 demonstrations
+# (3 % success after bootstrapping, 17 % after 40 iterations, validation seeds); with 50
+# demonstrations and 60 iterations of one pass each it reaches 23 % and 33 %, about as far as
+# 100 demonstrations (23 %, 30 %) in the same time: chosen on validation seeds.
 TASK_PRESETS: dict[tuple[str, str], RunConfig] = {
     ("paper", "microwave"): dataclasses.replace(_PAPER, demos=75, offline_epochs=35),
+    ("cpu-pixels", "occluded"): dataclasses.replace(
+        PRESETS["cpu-pixels"], demos=50, online_iterations=60, online_epochs=1.0
+    ),
 }
 
 

@@ -111,6 +111,10 @@ def test_the_setup_line_describes_each_presets_observations_and_task_sizes():
     assert microwave.startswith("75 demonstrations, 35 bootstrapping epochs, 100 online")
     assert microwave.endswith("through a ResNet-18 with GroupNorm")
     assert sweep.our_setup("paper", "pick_place").startswith("100 demonstrations, 100 ")
+    # The occluded task from pixels has its own sizes at cpu-pixels; pick and place keeps 20.
+    occluded = sweep.our_setup("cpu-pixels", "occluded")
+    assert occluded.startswith("50 demonstrations, 50 bootstrapping epochs, 60 online")
+    assert pixels.startswith("20 demonstrations, 50 bootstrapping epochs, 40 online")
 
 
 def test_bad_arguments_are_refused():
