@@ -297,8 +297,9 @@ PRESETS: dict[str, RunConfig] = {
 # Where a preset differs by task: the paper's microwave runs 75 demonstrations and 35
 # bootstrapping epochs. The occluded task from pixels learns little from 20 demonstrations
 # (3 % success after bootstrapping, 17 % after 40 iterations, validation seeds); with 50
-# demonstrations and 60 iterations of one pass each it reaches 23 % and 33 %, about as far as
-# 100 demonstrations (23 %, 30 %) in the same time: chosen on validation seeds.
+# demonstrations and 60 iterations of one pass each it reaches 23 % and 33 % in 45 minutes,
+# 100 demonstrations, 30 epochs and 40 iterations 23 % and 37 % in 52: chosen on validation
+# seeds (one seed each, so the two are not told apart) for the shorter run.
 TASK_PRESETS: dict[tuple[str, str], RunConfig] = {
     ("paper", "microwave"): dataclasses.replace(_PAPER, demos=75, offline_epochs=35),
     ("cpu-pixels", "occluded"): dataclasses.replace(
