@@ -7,6 +7,7 @@
     python benchmarks/policy_step.py --preset unet-32 unet-128 --macs  # arithmetic, no timing
     python benchmarks/policy_step.py --preset unet-128 --divisors 8 --policies uniform relative
     python benchmarks/policy_step.py --preset unet-128 --horizon 64 --batch 32
+    python benchmarks/policy_step.py --preset unet-32 --divisors 1 8 --compile  # torch.compile
 
 A step is what ``DaggerRunner`` times as training: ``zero_grad``, ``DiffusionPolicy.compute_loss``
 (observation encoder, DDPM noising, the U-Net), ``backward``, the optimizer step and the EMA
@@ -18,6 +19,10 @@ initial policy with its own optimizer and EMA:
 - ``r = ...``: ``drift_policy.modulate(policy.noise_net, rank=r)`` (the uniform rank policy);
 - ``relative r_max/d``: every layer at 1/d of its own full rank
   (``drift_policy.relative_ranks``), with ``--policies ... relative``.
+
+``--compile`` adds, beside every configuration, a copy whose U-Net is compiled in place
+(``nn.Module.compile()``, TorchInductor), timed against the same eager plain step; compilation
+happens in the warm-up and is not timed.
 
 ``--horizon`` sets the prediction horizon (the U-Net's sequence length; ours is 16, LeRobot's
 DiffusionPolicy defaults to 64).
@@ -114,6 +119,7 @@ class Args:
     adam: bool = False
     profile: int | None = None
     macs: bool = False
+    compile: bool = False
     path: str = "auto"
     markdown: str | None = None
     seed: int = 0
@@ -171,11 +177,14 @@ def build(
     device: torch.device,
     path: str = "auto",
     policy_name: str = "uniform",
+    compile_net: bool = False,
 ) -> Config:
     policy = copy.deepcopy(base)
     if rank is not None:
         modulate_at(policy.noise_net, rank, policy_name)
         set_compute_path(policy.noise_net, path)
+    if compile_net:
+        policy.noise_net.compile()  # in place: parameter names and the EMA's pairing unchanged
     optimizer = torch.optim.Adam(policy.parameters(), lr=1e-4, **ADAM[adam])
     return Config(name, policy, optimizer, EMA(policy), rank, policy_name)
 
@@ -230,6 +239,13 @@ def run_preset(name: str, args: Args, device: torch.device) -> tuple[list[str], 
                 continue  # every policy is full rank at r_max
             label = f"r = {r}" if policy_name == "uniform" else f"{policy_name} {r}/{top}"
             configs.append(build(base, r, args.adam_impl, label, device, args.path, policy_name))
+    if args.compile:
+        eager = [(c.rank, c.name, c.policy_name) for c in configs[1:]]
+        for r, label, policy_name in [(None, "plain", "uniform"), *eager]:
+            configs.append(
+                build(base, r, args.adam_impl, f"{label}, compiled", device, args.path,
+                      policy_name, compile_net=True)
+            )  # fmt: skip
     steps = {c.name: step_fn(c, batch, device) for c in [plain, *configs]}
     for run in steps.values():  # warm-up: allocator, oneDNN primitives
         run()
@@ -482,6 +498,8 @@ def parse(argv: list[str] | None = None) -> Args:
                         help="print op tables of a plain and a rank-RANK step instead")  # fmt: skip
     parser.add_argument("--macs", action="store_true",
                         help="count the layers' multiply-adds instead (no timing)")  # fmt: skip
+    parser.add_argument("--compile", action="store_true",
+                        help="also time each configuration with its U-Net compiled")  # fmt: skip
     parser.add_argument("--path", choices=PATH_CHOICES, default=Args.path,
                         help="force every factored layer to one compute path")  # fmt: skip
     parser.add_argument("--markdown", default=None, help="also write the tables to this file")
