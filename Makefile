@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV ?= .venv
 # A CPU build of PyTorch by default; pick another build with e.g. `make TORCH_SPEC=torch test`.
 TORCH_SPEC ?= torch==2.13.0
-EXTRAS ?= data,policy,placo,dev
+EXTRAS ?= data,policy,placo,qlora,dev
 PYTEST_ARGS ?=
 # A second environment for the tests marked `vision` (torchvision's ResNet-18 encoder).
 # torchvision's compiled operators must come from the build of the torch beside them, and
@@ -63,7 +63,7 @@ venv-lerobot: $(LEROBOT_STAMP)
 ## The whole test suite, slow tests included (what CI runs): everything but the tests marked
 ## `vision` in .venv, then those in .venv-vision (where a missing torchvision fails them).
 test: $(STAMP) $(VISION_STAMP)
-	$(BIN)/python -m pytest -n 2 -m "not vision and not lerobot" $(PYTEST_ARGS)
+	DRIFT_REQUIRE_QLORA=1 $(BIN)/python -m pytest -n 2 -m "not vision and not lerobot" $(PYTEST_ARGS)
 	DRIFT_REQUIRE_VISION=1 $(VISION_BIN)/python -m pytest -n 2 -m vision $(PYTEST_ARGS)
 	@if [ -n "$(LEROBOT_PYTHON)" ]; then $(MAKE) --no-print-directory test-lerobot; \
 	else echo "No Python 3.12 found: the LeRobot tests did not run (install Python 3.12, then make test-lerobot)"; fi

@@ -27,7 +27,7 @@ only layer replaced, the record's ``layer`` is the module that replaces it.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 import torch
 from torch import Tensor, nn
@@ -82,7 +82,7 @@ class LoRALayer(AdaptedLayer):
 
     def _new_adapters(self, rank: int, generator: torch.Generator | None = None) -> None:
         m, n = self.spec.matrix_shape
-        like = {"dtype": self.base_weight.dtype, "device": self.base_weight.device}
+        like = self._like()
         down = torch.empty(rank, n, **like)
         # Kaiming-uniform with a = sqrt(5), as nn.Linear and LoRA initialise their down factor.
         bound = 1.0 / math.sqrt(n)
@@ -95,19 +95,28 @@ class LoRALayer(AdaptedLayer):
         self.register_parameter("bias", bias)
         self.rank.fill_(rank)
 
+    def _like(self) -> dict[str, torch.dtype | torch.device]:
+        """The dtype and device of the layer's weights (the adapters are made like them)."""
+        return {"dtype": self.base_weight.dtype, "device": self.base_weight.device}
+
+    def base_matrix(self) -> Tensor:
+        """The frozen base weight as an m x n matrix (here the buffer itself; a subclass that
+        stores it otherwise, such as :class:`drift_policy.qlora.QLoRALayer`, computes it)."""
+        return self.base_weight
+
     def trainable_tensors(self) -> dict[str, nn.Parameter]:
         return {"up": self.up, "down": self.down}
 
     def effective_weight(self) -> Tensor:
         """``W_base + alpha * up @ down``, shaped like the plain layer's weight."""
-        return self._compose(self.base_weight, self.up, self.down)
+        return self._compose(self.base_matrix(), self.up, self.down)
 
     def _compose(self, base: Tensor, up: Tensor, down: Tensor) -> Tensor:
         return torch.addmm(base, up, down, alpha=self.alpha).view(self.spec.weight_shape)
 
     def weight_terms(self) -> tuple[Tensor, Tensor, Tensor, float]:
         """``(base_weight, up, down, alpha)``: the effective weight without recomposing."""
-        return self.base_weight, self.up, self.down, self.alpha
+        return self.base_matrix(), self.up, self.down, self.alpha
 
     def merge(self) -> None:
         """Fold the adapters into the base weight and zero ``up`` (outputs unchanged)."""
@@ -138,7 +147,7 @@ class LoRALayer(AdaptedLayer):
     def forward(self, x: Tensor, output_size: list[int] | None = None) -> Tensor:
         if output_size is not None:
             raise TypeError(f"module {self.module_name!r}: LoRALayer takes no output_size")
-        base = self.base_weight.view(self.spec.weight_shape)
+        base = self.base_matrix().view(self.spec.weight_shape)
         y = frozen_dense(self.spec, x, base, self.bias, None)
         return y + self.spec.factorised(x, self.up * self.alpha, self.down)
 
@@ -188,18 +197,37 @@ def inject_lora(
     Returns one :class:`~drift_policy.Replacement` per adapted layer (``{"weight"}`` replaced
     by ``{"up", "down"}``).
     """
-    targets = select_targets(model, layers, exclude, caller="inject_lora")
+    return inject_adapters(
+        model,
+        rank,
+        lambda layer, r, name: LoRALayer(layer, r, alpha, train_bias, name, generator),
+        layers,
+        exclude,
+        optimizer,
+        "inject_lora",
+    )
+
+
+def inject_adapters(
+    model: nn.Module,
+    rank: int | Mapping[str, int],
+    make: Callable[[nn.Module, int, str], LoRALayer],
+    layers: Sequence[type[nn.Module]],
+    exclude: Sequence[str],
+    optimizer: OptimizerArg,
+    caller: str,
+) -> list[Replacement]:
+    """:func:`inject_lora` with the adapter layer built by ``make(plain layer, rank, name)``
+    (a :class:`LoRALayer` or a subclass, such as :class:`drift_policy.qlora.QLoRALayer`)."""
+    targets = select_targets(model, layers, exclude, caller=caller)
     specs = [(n, LayerSpec.from_layer(m, n)) for n, m in targets.values()]
-    wanted = resolve_ranks(specs, rank, "inject_lora")  # type: ignore[arg-type]
+    wanted = resolve_ranks(specs, rank, caller)  # type: ignore[arg-type]
     missing = [n for n, _ in specs if n not in wanted]
     if missing:
-        raise InvalidRankError(f"inject_lora: the rank mapping names no rank for {missing[0]!r}")
+        raise InvalidRankError(f"{caller}: the rank mapping names no rank for {missing[0]!r}")
     _check(optimizer)
     weights = {key: m.weight for key, (_, m) in targets.items()}
-    wrapped = {
-        key: LoRALayer(m, wanted[n], alpha, train_bias, n, generator)
-        for key, (n, m) in targets.items()
-    }
+    wrapped = {key: make(m, wanted[n], n) for key, (n, m) in targets.items()}
     replace_modules(model, dict(wrapped))
     changes = [
         Replacement(
@@ -212,7 +240,7 @@ def inject_lora(
         )
         for key, layer in wrapped.items()
     ]
-    rebind_or_warn(optimizer, changes, "reset", "inject_lora", [], warn=False, stacklevel=2)
+    rebind_or_warn(optimizer, changes, "reset", caller, [], warn=False, stacklevel=3)
     return changes
 
 

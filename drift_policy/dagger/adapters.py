@@ -1,25 +1,40 @@
-"""What each algorithm does to the adapted module, as one plan object per kind of adapter.
+"""What each algorithm does to the adapted module, as one plan object per life cycle.
 
 A plan owns the adapter's life cycle: the structure a fresh run starts with, the rank
-scheduler of the bootstrapping phase (or none), what changes at the switch to online
-adaptation, and the trainable rank reported in the metrics.
+scheduler of the bootstrapping phase (or none), what follows every optimizer step, what
+changes at the switch to online adaptation, and the trainable rank reported in the metrics.
 
-============================ ================== =============================================
-plan                         algorithms         life cycle
-============================ ================== =============================================
-:class:`FullRank`            bc, hg-dagger      plain layers, full rank throughout
-:class:`Modulated`           drift-dagger       rank modulation from the start; the scheduler
-                                                lowers the rank after every offline epoch, or
-                                                (``decay="none"``) r_min is set at the switch
-:class:`LoRAAtSwitch`        drift-dagger-lora  plain offline; LoRA adapters of rank r_min
-                                                injected at the switch (the paper's D(L))
-:class:`LoRAScheduled`       drift-dagger-lora- LoRA from the start at r_max, merged and
-                             sched              re-injected at every scheduled rank change (or,
-                                                ``decay="none"``, at r_min at the switch): D(LR)
-============================ ================== =============================================
+=============================== ================== ==========================================
+plan                            algorithms         life cycle
+=============================== ================== ==========================================
+:class:`FullRank`               bc, hg-dagger      plain layers, full rank throughout
+:class:`Modulated`              drift-dagger       rank modulation from the start; the
+                                                   scheduler lowers the rank after every
+                                                   offline epoch, or (``decay="none"``) r_min
+                                                   is set at the switch
+:class:`LoRAAtSwitch`           drift-dagger-lora  plain offline; LoRA adapters of rank r_min
+                                                   injected at the switch (the paper's D(L))
+:class:`LoRAScheduled`          drift-dagger-lora- LoRA from the start at r_max, merged and
+                                sched              re-injected at every scheduled rank change
+                                                   (or, ``decay="none"``, at r_min at the
+                                                   switch): D(LR)
+:class:`Reorthonormalized`      drift-dagger-qr    :class:`Modulated`, and after every
+                                                   optimizer step each factored layer's ``u``
+                                                   and ``vh`` orthonormal again (QR)
+:class:`ModulatedThenLoRA`      drift-dagger-mplo  :class:`Modulated` offline; at the switch
+                                                   plain layers with the trained weights and
+                                                   LoRA adapters of rank r_min (MPLO)
+:class:`FinalStepsOnline`       drift-dagger-dsr   :class:`Modulated`; from the switch the loss
+                                                   draws the diffusion timesteps from the
+                                                   final :data:`DSR_SHARE` of the denoising
+                                                   steps (DSR)
+:class:`QLoRAScheduled`         qlora-dagger       :class:`LoRAScheduled` over a base stored
+                                                   in NF4 (:mod:`drift_policy.qlora`)
+=============================== ================== ==========================================
 
 The structure (:class:`Structure`) is what a checkpoint records to rebuild the module before
-loading its state: which adapter it holds, and the LoRA rank it was injected at.
+loading its state: which adapter it holds, the LoRA rank it was injected at, and the share of
+the diffusion timesteps the loss draws from.
 """
 
 from __future__ import annotations
@@ -33,28 +48,37 @@ from torch import nn
 from drift_policy import (
     RankSchedule,
     RankScheduler,
+    demodulate,
     inject_lora,
     lora_layers,
     max_rank,
     modulate,
     modulated_layers,
+    reorthonormalize,
     set_lora_rank,
     set_rank,
 )
-from drift_policy.dagger.algorithms import Adapter
+from drift_policy.dagger.algorithms import Adapter, PlanName
 from drift_policy.rank_policies import RankPolicy, get_rank_policy
 
 if TYPE_CHECKING:
     from drift_policy.dagger.config import DaggerConfig
 
 
+#: The share of the denoising steps DSR trains online: the final 10 %, the paper's.
+DSR_SHARE = 0.1
+
+
 @dataclasses.dataclass(frozen=True)
 class Structure:
     """Which adapter the adapted module holds (``lora_rank``: the rank LoRA was injected at;
-    under a per-layer rank policy each layer's own rank comes from the checkpoint)."""
+    under a per-layer rank policy each layer's own rank comes from the checkpoint), and
+    ``timestep_share``: the share of the diffusion timesteps, from the clean end, that the
+    loss draws from (None: all; the policy's ``compute_loss(..., timestep_share=)``)."""
 
     adapter: Adapter = "none"
     lora_rank: int | None = None
+    timestep_share: float | None = None
 
 
 def full_rank(module: nn.Module, name: str = "") -> int:
@@ -73,6 +97,10 @@ def full_rank(module: nn.Module, name: str = "") -> int:
 class AdapterPlan:
     """The life cycle of the adapted module; this base keeps plain layers at full rank."""
 
+    #: Whether the bootstrapping phase's scheduler stays after the switch (its state in the
+    #: checkpoints); False where the switch leaves no layer it could schedule.
+    keeps_scheduler = True
+
     def __init__(self, config: DaggerConfig, top: int) -> None:
         self.config = config
         self.full_rank = top
@@ -90,12 +118,22 @@ class AdapterPlan:
         elif structure.adapter == "lora":
             assert structure.lora_rank is not None
             inject_lora(module, structure.lora_rank, alpha=self.config.lora_alpha)
+        elif structure.adapter == "qlora":
+            from drift_policy.qlora import inject_qlora
+
+            assert structure.lora_rank is not None
+            inject_qlora(module, structure.lora_rank, alpha=self.config.lora_alpha)
 
     def make_scheduler(
         self, module: nn.Module, optimizer: torch.optim.Optimizer
     ) -> RankScheduler | None:
         """The bootstrapping phase's rank scheduler (not started), or None."""
         return None
+
+    def after_step(self, module: nn.Module, optimizer: torch.optim.Optimizer) -> bool:
+        """What follows every optimizer step (timed with it); True if it replaced trainable
+        tensors (a DDP wrapper is then rebuilt)."""
+        return False
 
     def to_online(self, module: nn.Module, optimizer: torch.optim.Optimizer) -> Structure | None:
         """The switch from bootstrapping to online adaptation; the new structure if it
@@ -152,23 +190,34 @@ class Modulated(AdapterPlan):
         return max(layer.current_rank for _, layer in modulated_layers(module))
 
 
+def _lora_rank(module: nn.Module) -> int | None:
+    """The largest LoRA rank of ``module``, or None if it holds no LoRA layer."""
+    adapters = lora_layers(module)
+    return max(layer.current_rank for _, layer in adapters) if adapters else None
+
+
+def _lora_at_r_min(
+    plan: AdapterPlan, module: nn.Module, optimizer: torch.optim.Optimizer
+) -> Structure:
+    """LoRA adapters of rank r_min on the plain layers of ``module`` (the optimizer's weights
+    leave it, the adapters enter it with fresh state)."""
+    r_min = plan.config.r_min
+    inject_lora(module, r_min, alpha=plan.config.lora_alpha, optimizer=optimizer)
+    # Each layer's own rank, read from the fresh adapters (whose weights are the plain ones;
+    # under the uniform policy nothing changes); the checkpoint's rank buffers restore them.
+    set_lora_rank(module, plan._terminal(module, plan.full_rank), optimizer=optimizer)
+    return Structure("lora", r_min)
+
+
 class LoRAAtSwitch(AdapterPlan):
     """Full rank offline, LoRA adapters of rank r_min from the switch on (D(L))."""
 
     def to_online(self, module: nn.Module, optimizer: torch.optim.Optimizer) -> Structure | None:
-        r_min = self.config.r_min
-        # The plain weights leave the optimizer, the adapters enter it with fresh state.
-        inject_lora(module, r_min, alpha=self.config.lora_alpha, optimizer=optimizer)
-        # Each layer's own rank, read from the fresh adapters (whose weights are the plain ones;
-        # under the uniform policy nothing changes); the checkpoint's rank buffers restore them.
-        set_lora_rank(module, self._terminal(module, self.full_rank), optimizer=optimizer)
-        return Structure("lora", r_min)
+        return _lora_at_r_min(self, module, optimizer)
 
     def rank(self, module: nn.Module) -> int:
-        adapters = lora_layers(module)
-        if adapters:
-            return max(layer.current_rank for _, layer in adapters)
-        return self.full_rank
+        rank = _lora_rank(module)
+        return self.full_rank if rank is None else rank
 
 
 class LoRAScheduled(LoRAAtSwitch):
@@ -194,12 +243,64 @@ class LoRAScheduled(LoRAAtSwitch):
         return None
 
 
+class Reorthonormalized(Modulated):
+    """D(RR) with each factored layer's ``u`` and ``vh`` orthonormal again after every
+    optimizer step (the appendix's QR: :func:`drift_policy.reorthonormalize`, which keeps the
+    effective weight up to rounding and carries the optimizer's moments over)."""
+
+    def after_step(self, module: nn.Module, optimizer: torch.optim.Optimizer) -> bool:
+        return bool(reorthonormalize(module, optimizer=optimizer))
+
+
+class ModulatedThenLoRA(Modulated):
+    """Rank modulation offline (the scheduler's decay), then at the switch plain layers with
+    the trained weights and LoRA adapters of rank r_min (the appendix's MPLO)."""
+
+    keeps_scheduler = False  # the switch leaves no rank-modulated layer to schedule
+
+    def to_online(self, module: nn.Module, optimizer: torch.optim.Optimizer) -> Structure | None:
+        # Full rank first (the optimizer then holds each layer's weight Parameter), plain
+        # layers holding those Parameters, then the adapters in their place.
+        set_rank(module, max_rank(module), optimizer=optimizer)
+        demodulate(module)
+        return _lora_at_r_min(self, module, optimizer)
+
+    def rank(self, module: nn.Module) -> int:
+        rank = _lora_rank(module)
+        return super().rank(module) if rank is None else rank
+
+
+class FinalStepsOnline(Modulated):
+    """D(RR) whose online training draws the diffusion timesteps from the final
+    :data:`DSR_SHARE` of the denoising steps, those nearest the clean action (the appendix's
+    DSR)."""
+
+    def to_online(self, module: nn.Module, optimizer: torch.optim.Optimizer) -> Structure | None:
+        super().to_online(module, optimizer)
+        return Structure("modulation", timestep_share=DSR_SHARE)
+
+
+class QLoRAScheduled(LoRAScheduled):
+    """D(LR) over a base stored in NF4, quantised again at every merge (the appendix's
+    QLoRA; :mod:`drift_policy.qlora`)."""
+
+    def start(self) -> Structure:
+        return Structure("qlora", self.config.r_max or self.full_rank)
+
+
+#: Each plan by its name in :class:`~drift_policy.dagger.algorithms.Algorithm`.
+PLANS: dict[PlanName, type[AdapterPlan]] = {
+    "full-rank": FullRank,
+    "modulated": Modulated,
+    "lora-at-switch": LoRAAtSwitch,
+    "lora-scheduled": LoRAScheduled,
+    "reorthonormalized": Reorthonormalized,
+    "modulated-then-lora": ModulatedThenLoRA,
+    "final-steps-online": FinalStepsOnline,
+    "qlora-scheduled": QLoRAScheduled,
+}
+
+
 def plan_for(config: DaggerConfig, module: nn.Module, name: str = "") -> AdapterPlan:
     """The plan of ``config.algo`` for ``module`` (the plain module, before any adapter)."""
-    algorithm = config.algorithm
-    top = full_rank(module, name)
-    if algorithm.adapter == "modulation":
-        return Modulated(config, top)
-    if algorithm.adapter == "lora":
-        return LoRAScheduled(config, top) if algorithm.scheduled else LoRAAtSwitch(config, top)
-    return FullRank(config, top)
+    return PLANS[config.algorithm.plan](config, full_rank(module, name))

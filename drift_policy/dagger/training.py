@@ -8,11 +8,12 @@ took. The runner sums them into the run's records; nothing is carried between ca
 Under several processes (:class:`~drift_policy.dagger.world.World`) the policy trains through
 a DistributedDataParallel wrapper (:mod:`drift_policy.distributed`), rebuilt after every change
 of the trainable tensors (rank changes, LoRA injection and re-injection, the switch to online
-adaptation) on every process at once. Every process draws the same global batch of windows
-(the sampler's generator is the same everywhere) and trains on its contiguous shard; the
-diffusion noise and timesteps come from a generator of its own, so the shards are not
-correlated. DDP averages the shards' gradients, so N processes compute what one process would
-(in distribution; exactly, up to float reduction, for a loss without randomness).
+adaptation, the QR variant's re-orthonormalisation after every step) on every process at
+once. Every process draws the same global batch of windows (the sampler's generator is the
+same everywhere) and trains on its contiguous shard; the diffusion noise and timesteps come
+from a generator of its own, so the shards are not correlated. DDP averages the shards'
+gradients, so N processes compute what one process would (in distribution; exactly, up to
+float reduction, for a loss without randomness).
 """
 
 from __future__ import annotations
@@ -47,8 +48,10 @@ class LossModule(nn.Module):
         super().__init__()
         self.policy = policy
 
-    def forward(self, batch: dict[str, Any], generator: torch.Generator) -> torch.Tensor:
-        return self.policy.compute_loss(batch, generator=generator)
+    def forward(
+        self, batch: dict[str, Any], generator: torch.Generator, options: dict[str, Any]
+    ) -> torch.Tensor:
+        return self.policy.compute_loss(batch, generator=generator, **options)
 
 
 def ddp_settings(device: torch.device) -> dict[str, Any]:
@@ -104,6 +107,8 @@ class Trainer:
         self.scheduler: RankScheduler | None = None
         self.ema: EMA | None = None
         self.replica: nn.Module | None = None  # the DDP wrapper (several processes only)
+        # Keywords of compute_loss the structure asks for (DSR's timestep_share online).
+        self.loss_options: dict[str, Any] = {}
 
     @property
     def module(self) -> nn.Module:
@@ -116,6 +121,7 @@ class Trainer:
         """A fresh run: build the structure, a new optimizer, EMA and started scheduler."""
         cfg = self.config
         self.plan.build(self.module, structure)
+        self._follow(structure)
         self.optimizer = make_optimizer(self.policy, cfg.lr, cfg.fused_adam)
         if cfg.ema_power is not None:
             self.ema = EMA(self.policy, power=cfg.ema_power)
@@ -139,6 +145,7 @@ class Trainer:
         """A resumed run: rebuild the recorded structure, then load every state."""
         cfg = self.config
         self.plan.build(self.module, structure)
+        self._follow(structure)
         self.policy.load_state_dict(saved["policy"])  # restores every layer's rank too
         self.optimizer = make_optimizer(
             self.policy, cfg.lr, cfg.fused_adam, saved["optimizer_order"]
@@ -153,6 +160,12 @@ class Trainer:
             self.ema.load_state_dict(saved["ema"])
         resume.set_rng_state(saved["rng"], self.rng, self._generators())
         self._wrap()
+
+    def _follow(self, structure: Structure) -> None:
+        """The loss keywords of ``structure``: only those it sets, so that any policy's
+        ``compute_loss(batch, generator)`` serves the algorithms that set none."""
+        share = structure.timestep_share
+        self.loss_options = {} if share is None else {"timestep_share": share}
 
     def _wrap(self) -> None:
         """Build the DDP wrapper (several processes), or a fresh one if the trainable tensors
@@ -196,11 +209,15 @@ class Trainer:
             with Stopwatch(self.device) as watch:
                 self.optimizer.zero_grad(set_to_none=True)
                 if self.replica is not None:
-                    loss = self.replica(tensors, self.train_gen)
+                    loss = self.replica(tensors, self.train_gen, self.loss_options)
                 else:
-                    loss = self.policy.compute_loss(tensors, generator=self.train_gen)
+                    loss = self.policy.compute_loss(
+                        tensors, generator=self.train_gen, **self.loss_options
+                    )
                 loss.backward()
                 self.optimizer.step()
+                if self.plan.after_step(self.module, self.optimizer):
+                    self._wrap()
                 if self.ema is not None:
                     self.ema.update(self.policy)
             seconds += watch.seconds
@@ -225,7 +242,11 @@ class Trainer:
         assert self.optimizer is not None
         with Stopwatch(self.device) as watch:
             structure = self.plan.to_online(self.module, self.optimizer)
+            if not self.plan.keeps_scheduler:
+                self.scheduler = None
             self._wrap()
+        if structure is not None:
+            self._follow(structure)
         return Change(watch.seconds, structure)
 
     # -- reading ------------------------------------------------------------------------

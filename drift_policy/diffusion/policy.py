@@ -35,6 +35,7 @@ The U-Net is ``policy.noise_net``; rank modulation is applied to it
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Mapping, Sequence
 
 import torch
@@ -158,6 +159,16 @@ def _scheduler_config(steps: int) -> dict:
     }
 
 
+def timestep_count(share: float | None, total: int) -> int:
+    """How many of the ``total`` diffusion timesteps, from the clean end, a loss restricted to
+    ``share`` of them draws from: ``ceil(share * total)`` (at least 1), ``total`` for None."""
+    if share is None:
+        return total
+    if isinstance(share, bool) or not isinstance(share, (int, float)) or not 0 < share <= 1:
+        raise PolicyInputError(f"timestep_share must be None or a number in (0, 1], got {share!r}")
+    return max(1, math.ceil(share * total))
+
+
 class DiffusionPolicy(nn.Module):
     """See the module docstring. ``compute_loss`` and ``predict_action`` validate their input."""
 
@@ -272,10 +283,19 @@ class DiffusionPolicy(nn.Module):
         return self.obs_encoder(prepared, generator)
 
     def compute_loss(
-        self, batch: Mapping[str, object], generator: torch.Generator | None = None
+        self,
+        batch: Mapping[str, object],
+        generator: torch.Generator | None = None,
+        timestep_share: float | None = None,
     ) -> Tensor:
-        """DDPM noise-prediction loss on ``{"obs": {...}, "action": (B, pred_horizon, A)}``."""
+        """DDPM noise-prediction loss on ``{"obs": {...}, "action": (B, pred_horizon, A)}``.
+
+        ``timestep_share`` restricts the diffusion timesteps the loss draws to the final
+        denoising steps, those nearest the clean action: ``t`` uniform in ``[0, ceil(share *
+        num_train_timesteps))`` instead of every step (the paper's DSR variant trains online
+        on the last 10 %); None: every timestep."""
         cfg = self.config
+        high = timestep_count(timestep_share, cfg.num_train_timesteps)
         if not isinstance(batch, Mapping) or "obs" not in batch or "action" not in batch:
             raise PolicyInputError("compute_loss: batch must be a dict with 'obs' and 'action'")
         action = batch["action"]
@@ -307,9 +327,7 @@ class DiffusionPolicy(nn.Module):
             target = target - reference.to(device)
         target = self.normalizer.normalize("action", target)
         noise = torch.randn(target.shape, generator=generator, device=device)
-        steps = torch.randint(
-            0, cfg.num_train_timesteps, (target.shape[0],), generator=generator, device=device
-        )
+        steps = torch.randint(0, high, (target.shape[0],), generator=generator, device=device)
         noisy = self.train_scheduler.add_noise(target, noise, steps)
         return F.mse_loss(self.noise_net(noisy, steps, cond), noise)
 

@@ -9,9 +9,10 @@ import torch
 
 import drift_policy as dp
 from drift_policy.dagger import DaggerConfig
-from drift_policy.dagger.adapters import Structure, full_rank
+from drift_policy.dagger.adapters import DSR_SHARE, Structure, full_rank
 from drift_policy.dagger.training import Trainer
 from drift_policy.diffusion import DiffusionPolicy, PolicyConfig
+from tests.optional import require_torchao
 
 EPOCHS, R_MIN = 4, 4
 
@@ -33,11 +34,24 @@ CASES = [
     ("drift-dagger-lora", "linear", Structure("none"), 32, R_MIN),
     ("drift-dagger-lora-sched", "linear", Structure("lora", 32), 32, R_MIN),
     ("drift-dagger-lora-sched", "none", Structure("lora", 32), 32, R_MIN),
+    ("drift-dagger-qr", "linear", Structure("modulation"), 32, R_MIN),
+    ("drift-dagger-mplo", "linear", Structure("modulation"), 32, R_MIN),
+    ("drift-dagger-mplo", "none", Structure("modulation"), 32, R_MIN),
+    ("drift-dagger-dsr", "linear", Structure("modulation"), 32, R_MIN),
+    ("qlora-dagger", "linear", Structure("qlora", 32), 32, R_MIN),
 ]
+# The structure the switch to online adaptation records (None: unchanged).
+SWITCHED = {
+    "drift-dagger-lora": Structure("lora", R_MIN),
+    "drift-dagger-mplo": Structure("lora", R_MIN),
+    "drift-dagger-dsr": Structure("modulation", timestep_share=DSR_SHARE),
+}
 
 
 @pytest.mark.parametrize(("algo", "decay", "structure", "first", "online"), CASES)
 def test_each_plan_through_its_life_cycle(algo, decay, structure, first, online):
+    if algo == "qlora-dagger":
+        require_torchao()
     policy = _policy()
     assert full_rank(policy.noise_net) == 32
     config = DaggerConfig(
@@ -48,7 +62,7 @@ def test_each_plan_through_its_life_cycle(algo, decay, structure, first, online)
     assert start == structure
     trainer.start(start)
     assert trainer.rank() == first
-    scheduled = algo in ("drift-dagger", "drift-dagger-lora-sched") and decay != "none"
+    scheduled = algo not in ("bc", "hg-dagger", "drift-dagger-lora") and decay != "none"
     assert (trainer.scheduler is not None) == scheduled
     ranks = []
     for _ in range(EPOCHS):
@@ -58,7 +72,7 @@ def test_each_plan_through_its_life_cycle(algo, decay, structure, first, online)
     assert trainer.rank() == online
     if trainer.scheduler is not None:  # linear from 32 to 4 over 4 epochs
         assert ranks == [25, 18, 11, 4]
-    assert changed == (Structure("lora", R_MIN) if algo == "drift-dagger-lora" else None)
+    assert changed == SWITCHED.get(algo)
     # Every trainable tensor is in the optimizer, in the module's order, in one group.
     trainable = [p for p in policy.parameters() if p.requires_grad]
     assert [id(p) for p in trainer.optimizer.param_groups[0]["params"]] == [
@@ -91,6 +105,7 @@ def _layer_ranks(module: torch.nn.Module) -> dict[str, int]:
         ("drift-dagger", "none"),
         ("drift-dagger-lora", "linear"),
         ("drift-dagger-lora-sched", "linear"),
+        ("drift-dagger-mplo", "linear"),
     ],
 )
 def test_per_layer_rank_policies_through_each_plan(algo, decay, policy):
