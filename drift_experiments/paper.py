@@ -1,4 +1,4 @@
-"""The paper's five tables: their rows (as ``examples/dagger.py`` flags), the paper's own
+"""The paper's tables: their rows (as ``examples/dagger.py`` flags), the paper's own
 numbers, our figures from run folders, and the markdown that sets the two side by side.
 
 ============== ======================================= ========================================
@@ -10,6 +10,7 @@ benchmark      Expert, BC, HG, D(L), D(LR), D(RR),     SR, MSD, NEL, CT
                on pick and place and on microwave
 mbt            HG, D(L), D(LR), D(RR)                  SR, MBT offline / online / all
 microwave-rmin the rmin rows on microwave              SR, MBT (and HG as the reference)
+appendix       D, QR, FPMO, MPLO, DSR, QLoRA           SR, MBT (ratios to D)
 ============== ======================================= ========================================
 
 The conventions of our figures, stated under every table: SR, NEL, CT and MBT are the mean
@@ -17,8 +18,8 @@ and sample standard deviation (ddof 1) over the seeds of a row (one seed: its va
 MSD, as in the paper, is the mean and standard deviation of the task duration over
 evaluation episodes, here all final-evaluation episodes of all seeds pooled, once over the
 successful episodes and once over all of them (a failure counted at the step cap it ran to).
-Ratios to HG are ratios of means on the same task and preset; they carry across hardware
-where absolute times do not. Under every MBT table a machine-speed check gives each row's
+Ratios to HG (the appendix table's: to D) are ratios of means on the same task and preset;
+they carry across hardware where absolute times do not. Under every MBT table a machine-speed check gives each row's
 first bootstrapping epoch (the same full-rank step in most rows) and its MBTs relative to it,
 for rows that ran while the shared machine was faster or slower. A run without a
 ``summary.json`` (not started, or not finished) is listed as missing and never averaged in.
@@ -69,6 +70,10 @@ class Table:
     rows: tuple[Row, ...]
     first_column: str
     paper_setup: str  # the paper's configuration for this table
+    base: str = "hg"  # the key of the row the ratio columns divide by
+    base_label: str = "HG"  # how the ratio columns name it
+    note: str = ""  # what the rows are, where their names alone do not say
+    speed_note: str | None = None  # the machine-speed check's note (None: SPEED_NOTE)
 
     def row(self, key: str) -> Row:
         for row in self.rows:
@@ -210,7 +215,56 @@ MBT = Table(
     ),
 )  # fmt: skip
 
-TABLES: dict[str, Table] = {t.name: t for t in (DECAY, RMIN, BENCHMARK, MBT, MICROWAVE_RMIN)}
+APPENDIX_SPEED_NOTE = (
+    "Machine-speed check: epoch 1 is each run's first bootstrapping epoch (mean batch time, "
+    "mean ± sample std over seeds), the same full-rank step in D, QR, FPMO, MPLO and DSR "
+    "(the sigmoid tau 0.5 schedule starts at r_max, where QR has no factors to "
+    "re-orthonormalise); QLoRA starts with LoRA adapters of rank r_max on its NF4 base, "
+    "dequantised at every forward, a dearer step. Where epoch 1 differs between rows that "
+    "compute the same step, the machine ran at another speed: compare such rows by the MBT "
+    "÷ epoch 1 columns."
+)
+
+# The paper's appendix table "additional baselines and variants" (MVS pick and place; MBT in
+# seconds, RTX 4090). Its D row is D(RR) with the sigmoid decay; FPMO is drift-dagger's
+# default here (full rank offline, r_min from the switch), so the two are drift-dagger runs.
+APPENDIX = Table(
+    name="appendix",
+    title="Additional baselines and variants (the paper's appendix, tab:pnp)",
+    kind="mbt",
+    tasks=(PNP,),
+    first_column="Method",
+    paper_setup="r_min 256, QLoRA with the sigmoid decay (steepness 0.5); the rest of its "
+    "set-up is not stated (its D row has the batch-time table's D(RR) figures: 100 "
+    "demonstrations, 100 bootstrapping epochs, 50 online iterations, r_max 2048)",
+    rows=(
+        Row("d", "D", (*DRR, *SIGMOID_05), {PNP: _mbt("1.0", "0.26", "0.22", "0.24")}),
+        Row("qr", "QR", ("--algo", "drift-dagger-qr"),
+            {PNP: _mbt("1.0", "0.55", "0.33", "0.47")}),
+        Row("fpmo", "FPMO", (*DRR, "--decay", "none"),
+            {PNP: _mbt("1.0", "0.28", "0.22", "0.26")}),
+        Row("mplo", "MPLO", ("--algo", "drift-dagger-mplo"),
+            {PNP: _mbt("1.0", "0.26", "0.22", "0.24")}),
+        Row("dsr", "DSR", ("--algo", "drift-dagger-dsr"),
+            {PNP: _mbt("0.0", "0.26", "0.22", "0.24")}),
+        Row("qlora", "QLoRA", ("--algo", "qlora-dagger"),
+            {PNP: _mbt("0.48", "0.27", "0.23", "0.25")}),
+    ),
+    base="d",
+    base_label="D",
+    note="D: `drift-dagger --decay sigmoid` (the paper's D(RR)); QR: `drift-dagger-qr` "
+    "(D with u and vh re-orthonormalised after every optimizer step); FPMO: `drift-dagger` "
+    "with no decay, its default (full rank offline, r_min from the switch); MPLO: "
+    "`drift-dagger-mplo` (rank modulation offline, LoRA of rank r_min online); DSR: "
+    "`drift-dagger-dsr` (D, online on the final 10 % of the denoising steps only); QLoRA: "
+    "`qlora-dagger` (D(LR) on a base stored in NF4). All but FPMO with the sigmoid decay, "
+    "tau 0.5.",
+    speed_note=APPENDIX_SPEED_NOTE,
+)  # fmt: skip
+
+TABLES: dict[str, Table] = {
+    t.name: t for t in (DECAY, RMIN, BENCHMARK, MBT, MICROWAVE_RMIN, APPENDIX)
+}
 
 
 # -- our figures from run folders ----------------------------------------------------------
@@ -391,24 +445,26 @@ def _paper_with_ratio(value: str | None, base: str | None) -> str:
     return value if ratio == "-" else f"{value} ({ratio})"
 
 
-def _hg(figures: Sequence[RowFigures]) -> RowFigures | None:
-    return next((f for f in figures if f.row.key == "hg" and f.done), None)
+def _base(table: Table, figures: Sequence[RowFigures]) -> RowFigures | None:
+    """The row the ratio columns divide by (HG, or the table's own), if it has runs."""
+    return next((f for f in figures if f.row.key == table.base and f.done), None)
 
 
-def _paper_hg(table: Table, task: str) -> dict[str, str]:
+def _paper_base(table: Table, task: str) -> dict[str, str]:
     for row in table.rows:
-        if row.key == "hg" and task in row.paper:
+        if row.key == table.base and task in row.paper:
             return row.paper[task]
-    return PAPER_HG_MBT.get(task, {})
+    return PAPER_HG_MBT.get(task, {}) if table.base == "hg" else {}
 
 
 def mbt_table(table: Table, task: str, figures: Sequence[RowFigures]) -> list[str]:
     """Markdown lines: SR and the three mean batch times, ours beside the paper's."""
     header = [table.first_column, "seeds", "SR", "SR (paper)"]
+    by = table.base_label
     for stage in MBT_STAGES:
-        header += [f"MBT {stage} (ms)", "÷ HG", "paper: s (÷ HG)"]
+        header += [f"MBT {stage} (ms)", f"÷ {by}", f"paper: s (÷ {by})"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    hg, paper_hg = _hg(figures), _paper_hg(table, task)
+    hg, paper_hg = _base(table, figures), _paper_base(table, task)
     for f in figures:
         paper = f.row.paper.get(task, {})
         cells = [f.row.label, f.seeds_cell(), f.per_seed("sr").cell(".2f"), paper.get("sr", "-")]
@@ -428,10 +484,10 @@ def speed_table(table: Table, figures: Sequence[RowFigures]) -> list[str]:
     D(RR) (each decay that starts at r_max, every r_min) it is the same full-rank step, so
     rows run at other times can be compared through it when the machine's speed drifted.
     """
-    header = [table.first_column, "epoch 1 (ms)", "÷ HG"]
+    header = [table.first_column, "epoch 1 (ms)", f"÷ {table.base_label}"]
     header += [f"MBT {stage} ÷ epoch 1" for stage in MBT_STAGES]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    hg = _hg(figures)
+    hg = _base(table, figures)
     for f in figures:
         if f.row.expert:
             continue
@@ -457,9 +513,10 @@ def benchmark_table(table: Table, task: str, figures: Sequence[RowFigures]) -> l
     """Markdown lines: SR, MSD (two ways), NEL and CT, ours beside the paper's."""
     header = [table.first_column, "seeds", "SR", "SR (paper)", "MSD, successes (×10² steps)"]
     header += ["MSD, all (×10² steps)", "MSD (paper, ×10² steps)", "NEL (×10⁴)"]
-    header += ["NEL (paper, ×10⁴)", "CT (s)", "÷ HG", "CT paper: h (÷ HG)"]
+    by = table.base_label
+    header += ["NEL (paper, ×10⁴)", "CT (s)", f"÷ {by}", f"CT paper: h (÷ {by})"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    hg, paper_hg = _hg(figures), _paper_hg(table, task)
+    hg, paper_hg = _base(table, figures), _paper_base(table, task)
     for f in figures:
         paper = f.row.paper.get(task, {})
         if f.row.expert:
@@ -547,7 +604,8 @@ def _missing_note(figures: Sequence[RowFigures]) -> str:
     return "Missing runs (shown as missing, never averaged in): " + "; ".join(notes) + "."
 
 
-def conventions(kind: Kind) -> str:
+def conventions(kind: Kind, base: str = "HG") -> str:
+    """The notes under a table of ``kind``; ``base``: the row its ratios divide by."""
     common = (
         "Ours: mean ± sample standard deviation (ddof 1) over the seeds of a row, a single "
         "seed its value alone"
@@ -556,8 +614,8 @@ def conventions(kind: Kind) -> str:
         return (
             f"{common}. MBT: mean batch training time (optimizer step, EMA) of the offline "
             "epochs, of the online iterations and of all batches, ours in ms on this "
-            "machine's CPU, the paper's in s on an RTX 4090. ÷ HG: the ratio of the mean to "
-            "HG's on the same task and preset (the paper's from its own table)."
+            f"machine's CPU, the paper's in s on an RTX 4090. ÷ {base}: the ratio of the mean "
+            f"to {base}'s on the same task and preset (the paper's from its own table)."
         )
     return (
         f"{common} (SR, NEL, CT). MSD, as the paper defines it: the mean ± standard deviation "
@@ -566,8 +624,8 @@ def conventions(kind: Kind) -> str:
         "of them (a failure counted at the step cap it ran to); the paper does not say which "
         "it reports. NEL: expert labels, offline demonstrations plus online (×10⁴). CT: "
         "cumulative training time (training compute only), ours in s on this machine's CPU, "
-        "the paper's in hours on an RTX 4090; ÷ HG: the ratio of the mean to HG's on the "
-        "same task and preset. Expert: the scripted expert on the same evaluation seeds "
+        f"the paper's in hours on an RTX 4090; ÷ {base}: the ratio of the mean to {base}'s on "
+        "the same task and preset. Expert: the scripted expert on the same evaluation seeds "
         "(one evaluation: no spread over seeds)."
     )
 
@@ -579,12 +637,14 @@ def render(table: Table, figures_by_task: dict[str, Sequence[RowFigures]], conte
         f"Ours: `{context.preset}` preset ({context.setup}), {context.seeds} seed(s) per row. "
         f"The paper: {table.paper_setup}."
     )
+    if table.note:
+        out += ["", table.note]
     for task, figures in figures_by_task.items():
         out += ["", f"### {TASK_NAMES.get(task, task)}", ""]
         lines = (mbt_table if table.kind == "mbt" else benchmark_table)(table, task, figures)
         out += lines
-        out += ["", conventions(table.kind), _split_note(figures)]
+        out += ["", conventions(table.kind, table.base_label), _split_note(figures)]
         out += [note for note in (_launch_note(figures), _missing_note(figures)) if note]
         if table.kind == "mbt":
-            out += ["", *speed_table(table, figures), "", SPEED_NOTE]
+            out += ["", *speed_table(table, figures), "", table.speed_note or SPEED_NOTE]
     return "\n".join(out) + "\n"

@@ -92,7 +92,8 @@ class RunConfig:
     decay: Decay | None = None
     """the rank schedule's decay function; none: no schedule (full rank offline, r_min set
     once, at the switch to online); unset: the algorithm's default (drift-dagger: none;
-    drift-dagger-lora-sched: sigmoid, the paper's)"""
+    the scheduled others, drift-dagger-lora-sched and the appendix variants: sigmoid, the
+    paper's)"""
     tau: float | None = 0.5
     """rate of the sigmoid and exponential decays (None for the others)"""
     full_rank_margin: int = 0

@@ -27,7 +27,17 @@ from drift_experiments.presets import PRESETS, RunConfig, check_types, preset_fo
 
 # Written out so that --help needs no import of torch or MuJoCo; a test keeps them equal to
 # drift_policy.dagger.ALGORITHMS, drift_envs.TASKS and PRESETS.
-Algo = Literal["bc", "hg-dagger", "drift-dagger", "drift-dagger-lora", "drift-dagger-lora-sched"]
+Algo = Literal[
+    "bc",
+    "hg-dagger",
+    "drift-dagger",
+    "drift-dagger-lora",
+    "drift-dagger-lora-sched",
+    "drift-dagger-qr",
+    "drift-dagger-mplo",
+    "drift-dagger-dsr",
+    "qlora-dagger",
+]
 Task = Literal["pick_place", "microwave", "occluded"]
 PresetName = Literal["smoke", "demo", "cpu", "cpu-large", "cpu-pixels", "paper"]
 Split = Literal["validation", "test"]

@@ -100,6 +100,8 @@ class AdapterPlan:
     #: Whether the bootstrapping phase's scheduler stays after the switch (its state in the
     #: checkpoints); False where the switch leaves no layer it could schedule.
     keeps_scheduler = True
+    #: Keywords of the policy's ``compute_loss`` the plan's structures may set.
+    loss_keywords: tuple[str, ...] = ()
 
     def __init__(self, config: DaggerConfig, top: int) -> None:
         self.config = config
@@ -274,6 +276,8 @@ class FinalStepsOnline(Modulated):
     """D(RR) whose online training draws the diffusion timesteps from the final
     :data:`DSR_SHARE` of the denoising steps, those nearest the clean action (the appendix's
     DSR)."""
+
+    loss_keywords = ("timestep_share",)
 
     def to_online(self, module: nn.Module, optimizer: torch.optim.Optimizer) -> Structure | None:
         super().to_online(module, optimizer)

@@ -66,6 +66,23 @@ def ddp_settings(device: torch.device) -> dict[str, Any]:
     return settings
 
 
+def _check_loss_keywords(policy: nn.Module, keywords: tuple[str, ...], algo: str) -> None:
+    """Refuse, before anything trains, a policy whose ``compute_loss`` lacks a keyword the
+    algorithm passes (DSR's ``timestep_share``)."""
+    if not keywords:
+        return
+    parameters = inspect.signature(policy.compute_loss).parameters
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values()):
+        return
+    missing = [k for k in keywords if k not in parameters]
+    if missing:
+        raise ValueError(
+            f"{algo} passes {missing} to the policy's compute_loss, which "
+            f"{type(policy).__name__}.compute_loss does not take (drift_policy.diffusion."
+            "DiffusionPolicy does)"
+        )
+
+
 @dataclasses.dataclass(frozen=True)
 class Change:
     """A change of the trainable tensors (the scheduler's next rank, the switch to online
@@ -99,6 +116,7 @@ class Trainer:
         self.world = World.single() if world is None else world
         self.world.shard_size(config.batch_size)  # refuse a batch that does not divide
         self.plan = plan_for(config, self.module, adapt)
+        _check_loss_keywords(policy, self.plan.loss_keywords, config.algo)
         self.rng = np.random.default_rng(config.seed)
         train_seed = self.world.generator_seed(config.seed)
         self.train_gen = torch.Generator(device=device).manual_seed(train_seed)

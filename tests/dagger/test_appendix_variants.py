@@ -197,3 +197,14 @@ def test_the_timestep_share_is_checked():
     for bad in (0, -0.1, 1.5, float("nan"), True, "0.1"):
         with pytest.raises(PolicyInputError, match=r"timestep_share must be None or a number"):
             policy.compute_loss(tensors, timestep_share=bad)
+
+
+def test_dsr_refuses_a_policy_whose_loss_takes_no_timestep_share():
+    from tests.dagger.helpers import DeterministicPolicy
+
+    config = DaggerConfig(algo="drift-dagger-dsr", offline_epochs=1, r_min=R_MIN)
+    with pytest.raises(ValueError, match=r"drift-dagger-dsr passes \['timestep_share'\]"):
+        Trainer(config, DeterministicPolicy(), "noise_net", torch.device("cpu"))
+    # The others pass no keyword: any compute_loss(batch, generator) serves them.
+    Trainer(DaggerConfig(algo="drift-dagger-qr", offline_epochs=1, r_min=R_MIN),
+            DeterministicPolicy(), "noise_net", torch.device("cpu"))  # fmt: skip

@@ -68,10 +68,15 @@ def _train(world: World, algo: str) -> dict:
     }
 
 
+# QR re-orthonormalises (and rebuilds the DDP wrapper) after every step; MPLO replaces its
+# layers at the switch.
+TRAINED = ("hg-dagger", "drift-dagger", "drift-dagger-qr", "drift-dagger-mplo")
+
+
 def _trainer_runs(world: World) -> dict:
-    out = {algo: _train(world, algo) for algo in ("hg-dagger", "drift-dagger")}
+    out = {algo: _train(world, algo) for algo in TRAINED}
     if world.is_main:
-        out["one"] = {algo: _train(World.single(), algo) for algo in ("hg-dagger", "drift-dagger")}
+        out["one"] = {algo: _train(World.single(), algo) for algo in TRAINED}
     return out
 
 
@@ -90,12 +95,13 @@ def test_two_trainer_processes_match_one_through_the_schedule(trainer_runs):
     assert two["drift-dagger"]["ranks"] == [18, 4, 4]  # linear 32 -> 18 -> 4: two changes
     reference = _difference(two["hg-dagger"]["weights"], one["hg-dagger"]["weights"])
     assert 0 < reference < 1e-10
-    for algo in ("hg-dagger", "drift-dagger"):
+    for algo in TRAINED:
         assert _difference(two[algo]["weights"], trainer_runs[1][algo]["weights"]) == 0
         assert two[algo]["ranks"] == one[algo]["ranks"]
         assert [u.batches for u in two[algo]["units"]] == [u.batches for u in one[algo]["units"]]
-    difference = _difference(two["drift-dagger"]["weights"], one["drift-dagger"]["weights"])
-    assert difference <= FACTOR * reference, (difference, reference)
+    for algo in TRAINED[1:]:
+        difference = _difference(two[algo]["weights"], one[algo]["weights"])
+        assert difference <= FACTOR * reference, (algo, difference, reference)
     # The loss of the records is the global batch's: the mean over the two shards.
     for a, b in zip(two["drift-dagger"]["units"], one["drift-dagger"]["units"], strict=True):
         assert a.loss == pytest.approx(b.loss, rel=1e-9)

@@ -23,6 +23,7 @@ from drift_envs.data import EpisodeDataset
 from drift_experiments import PRESETS, Output, Settings, run
 from drift_policy.dagger import read_metrics
 from tests.dagger.helpers import kill_during_online
+from tests.optional import require_torchao
 
 REPOSITORY = Path(__file__).resolve().parents[2]
 
@@ -32,7 +33,8 @@ def demo_cache(out: Path, name: str) -> Path:
     return out / "demos" / f"{name}-envs{drift_envs.__version__}.zarr"
 
 
-ALGOS = ("bc", "hg-dagger", "drift-dagger", "drift-dagger-lora", "drift-dagger-lora-sched")
+ALGOS = ("bc", "hg-dagger", "drift-dagger", "drift-dagger-lora", "drift-dagger-lora-sched",
+         "drift-dagger-qr", "drift-dagger-mplo", "drift-dagger-dsr", "qlora-dagger")  # fmt: skip
 FULL_RANK = 64  # the smoke U-Net (16, 32, 64): its largest layer's rank
 OUTPUT_FIELDS = {f.name for f in dataclasses.fields(Output)}
 
@@ -59,6 +61,8 @@ def smoke(out: Path, run_dir: Path, algo: str = "drift-dagger", **changes) -> Se
 @pytest.mark.slow
 @pytest.mark.parametrize("algo", ALGOS)
 def test_smoke_preset_runs_every_algorithm(out, tmp_path, algo, capsys):
+    if algo == "qlora-dagger":
+        require_torchao()
     run_dir = tmp_path / algo
     summary = run(smoke(out, run_dir, algo))
     records = list(read_metrics(run_dir / "metrics.jsonl"))
@@ -261,8 +265,14 @@ def _episodes(path: Path) -> list[dict]:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("algo", ["drift-dagger", "drift-dagger-lora-sched"])
+@pytest.mark.parametrize(
+    "algo",
+    ["drift-dagger", "drift-dagger-lora-sched", "drift-dagger-qr", "drift-dagger-mplo",
+     "drift-dagger-dsr", "qlora-dagger"],
+)  # fmt: skip
 def test_killed_run_resumes_to_the_same_dataset(out, tmp_path, algo):
+    if algo == "qlora-dagger":
+        require_torchao()
     env = dict(os.environ)
     whole = tmp_path / "whole"
     subprocess.run(_command(out, whole, algo), check=True, env=env, capture_output=True)

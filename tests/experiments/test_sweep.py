@@ -20,6 +20,7 @@ from drift_experiments import build, paper, sweep
 from drift_experiments.settings import parse_settings
 from drift_policy.dagger import MetricsLog, read_metrics, seeds
 from drift_policy.dagger.resume import ADDED_SETTINGS
+from tests.optional import require_torchao
 
 REPOSITORY = Path(__file__).resolve().parents[2]
 
@@ -78,6 +79,14 @@ def test_every_row_reaches_the_config_and_only_shared_runs_share_a_folder():
     assert intent("microwave-rmin", "r1of4", "microwave")[4] == (
         "drift-dagger-r_min=1of4-decay=sigmoid-s0"
     )
+    # The appendix: D is the paper's D(RR) (the decay table's Sig. 0.5 run), FPMO is
+    # drift-dagger's default (the benchmark's D(RR) run); the variants run the sigmoid decay.
+    assert intent("appendix", "d")[1:] == intent("decay", "sig-0.5")[1:]
+    assert intent("appendix", "fpmo") == intent("benchmark", "d-rr")
+    assert intent("appendix", "fpmo")[1] == "none"
+    for key, algo in [("qr", "drift-dagger-qr"), ("mplo", "drift-dagger-mplo"),
+                      ("dsr", "drift-dagger-dsr"), ("qlora", "qlora-dagger")]:  # fmt: skip
+        assert intent("appendix", key) == (algo, "sigmoid", 0.5, 16, f"{algo}-s0")
     assert set(planned["benchmark"]) == {"pick_place", "microwave"}
     rmin_labels = [r.row.label for (r,) in planned["rmin"]["pick_place"]]
     assert rmin_labels[0] == "r_max/32 = 4 (paper 64)"
@@ -444,3 +453,83 @@ def test_a_two_row_smoke_sweep_runs_resumes_and_renders(tmp_path, capsys):
     assert (runs["HG"] / "metrics.jsonl").read_text() == metrics  # nothing trained again
     assert len(json.loads((runs["HG"] / "summary.json").read_text())["launches"]) == 2
     assert _cells(again, "HG")[:5] == _cells(markdown, "HG")[:5]
+
+
+# -- the appendix table ----------------------------------------------------------------------
+
+
+def test_report_only_renders_the_appendix_with_ratios_to_d(tmp_path):
+    argv = ["appendix", "--preset=smoke", "--seeds=2", "--report-only", f"--out={tmp_path}"]
+    runs = _planned(argv)
+    group = tmp_path / "pick_place-state-smoke"
+    # D is drift-dagger with the sigmoid decay, FPMO drift-dagger's default (no decay).
+    assert runs["d", 0].folder == group / "drift-dagger-decay=sigmoid-s0"
+    assert runs["fpmo", 1].folder == group / "drift-dagger-s1"
+    assert runs["qr", 0].folder == group / "drift-dagger-qr-s0"
+    assert runs["qlora", 1].folder == group / "qlora-dagger-s1"
+    T, F = True, False
+    for (key, seed), sr, successes, off, on, overall in [
+        (("d", 0), 1.0, [T, T], 0.100, 0.050, 0.080),
+        (("d", 1), 1.0, [T, T], 0.120, 0.070, 0.100),
+        (("qr", 0), 1.0, [T, T], 0.220, 0.100, 0.160),
+        (("qr", 1), 0.5, [T, F], 0.240, 0.140, 0.200),
+    ]:
+        run = runs[key, seed]
+        figures = {"off": off, "on": on, "all": overall, "epoch1": off}
+        _fake_run(run.folder, run.experiment, sr, successes, [30, 48], **figures)
+    markdown = sweep.reproduce(parse_sweep(argv))
+    assert (tmp_path / "tables" / "appendix-smoke.md").read_text() == markdown
+    assert _cells(markdown, "Method") == [
+        "Method", "seeds", "SR", "SR (paper)",
+        "MBT offline (ms)", "÷ D", "paper: s (÷ D)",
+        "MBT online (ms)", "÷ D", "paper: s (÷ D)",
+        "MBT all (ms)", "÷ D", "paper: s (÷ D)",
+    ]  # fmt: skip
+    assert _cells(markdown, "D") == [
+        "D", "2/2", "1.00 ± 0.00", "1.0", "110.0 ± 14.1", "1.00", "0.26 (1.00)",
+        "60.0 ± 14.1", "1.00", "0.22 (1.00)", "90.0 ± 14.1", "1.00", "0.24 (1.00)",
+    ]  # fmt: skip
+    # QR: 230 / 110, 120 / 60, 180 / 90 of D's means; the paper's 0.55 / 0.26, 0.33 / 0.22.
+    assert _cells(markdown, "QR") == [
+        "QR", "2/2", "0.75 ± 0.35", "1.0", "230.0 ± 14.1", "2.09", "0.55 (2.12)",
+        "120.0 ± 28.3", "2.00", "0.33 (1.50)", "180.0 ± 28.3", "2.00", "0.47 (1.96)",
+    ]  # fmt: skip
+    assert _cells(markdown, "DSR")[:7] == [
+        "DSR", "0/2 (s0 missing, s1 missing)", "missing", "0.0", "missing", "-", "0.26 (1.00)",
+    ]  # fmt: skip
+    assert [_cells(markdown, label)[0] for label in ("FPMO", "MPLO", "QLoRA")] == [
+        "FPMO", "MPLO", "QLoRA",
+    ]  # fmt: skip
+    assert _cells(markdown, "Method", table=1)[2] == "÷ D"
+    assert _cells(markdown, "QR", table=1)[1:3] == ["230.0 ± 14.1", "2.09"]
+    assert "D: `drift-dagger --decay sigmoid` (the paper's D(RR))" in markdown
+    assert "FPMO: `drift-dagger` with no decay, its default" in markdown
+    assert "÷ D: the ratio of the mean to D's on the same task and preset" in markdown
+    assert "QLoRA starts with LoRA adapters of rank r_max on its NF4 base" in markdown
+
+
+@pytest.mark.slow
+def test_the_appendix_table_runs_every_variant_at_the_smoke_preset(tmp_path):
+    require_torchao()
+    jobs = min(2, len(os.sched_getaffinity(0)))
+    argv = ["appendix", "--preset=smoke", "--seeds=1", f"--jobs={jobs}", f"--out={tmp_path}"]
+    markdown = sweep.reproduce(parse_sweep(argv))
+    group = tmp_path / "pick_place-state-smoke"
+    folders = {
+        "D": ("drift-dagger-decay=sigmoid-s0", "drift-dagger", "sigmoid"),
+        "QR": ("drift-dagger-qr-s0", "drift-dagger-qr", "sigmoid"),
+        "FPMO": ("drift-dagger-s0", "drift-dagger", "none"),
+        "MPLO": ("drift-dagger-mplo-s0", "drift-dagger-mplo", "sigmoid"),
+        "DSR": ("drift-dagger-dsr-s0", "drift-dagger-dsr", "sigmoid"),
+        "QLoRA": ("qlora-dagger-s0", "qlora-dagger", "sigmoid"),
+    }
+    d = json.loads((group / folders["D"][0] / "summary.json").read_text())
+    for label, (name, algo, decay) in folders.items():
+        summary = json.loads((group / name / "summary.json").read_text())
+        assert summary["config"]["algo"] == algo and summary["config"]["decay"] == decay
+        records = list(read_metrics(group / name / "metrics.jsonl"))
+        assert [r["rank"] for r in records if r["stage"] == "online"] == [8, 8]  # r_min
+        cells = _cells(markdown, label)
+        assert cells[1] == "1/1" and cells[2] == f"{summary['final_success_rate']:.2f}"
+        assert cells[4] == f"{summary['mbt_offline_s'] * 1e3:.1f}"
+        assert cells[5] == f"{summary['mbt_offline_s'] / d['mbt_offline_s']:.2f}"
