@@ -19,9 +19,10 @@ MSD, as in the paper, is the mean and standard deviation of the task duration ov
 evaluation episodes, here all final-evaluation episodes of all seeds pooled, once over the
 successful episodes and once over all of them (a failure counted at the step cap it ran to).
 Ratios to HG (the appendix table's: to D) are ratios of means on the same task and preset;
-they carry across hardware where absolute times do not. Under every MBT table a machine-speed check gives each row's
-first bootstrapping epoch (the same full-rank step in most rows) and its MBTs relative to it,
-for rows that ran while the shared machine was faster or slower. A run without a
+they carry across hardware where absolute times do not. Under every MBT table a
+machine-speed check gives each row's first bootstrapping epoch (the same full-rank step in
+most rows) and its MBTs relative to it, for rows that ran while the shared machine was faster
+or slower. A run without a
 ``summary.json`` (not started, or not finished) is listed as missing and never averaged in.
 
 This module reads files and writes text only (NumPy, no torch or MuJoCo); which folder holds
