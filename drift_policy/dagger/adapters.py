@@ -59,6 +59,7 @@ from drift_policy import (
     set_rank,
 )
 from drift_policy.dagger.algorithms import Adapter, PlanName
+from drift_policy.qlora import inject_qlora
 from drift_policy.rank_policies import RankPolicy, get_rank_policy
 
 if TYPE_CHECKING:
@@ -121,8 +122,6 @@ class AdapterPlan:
             assert structure.lora_rank is not None
             inject_lora(module, structure.lora_rank, alpha=self.config.lora_alpha)
         elif structure.adapter == "qlora":
-            from drift_policy.qlora import inject_qlora
-
             assert structure.lora_rank is not None
             inject_qlora(module, structure.lora_rank, alpha=self.config.lora_alpha)
 

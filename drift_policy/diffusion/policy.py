@@ -166,7 +166,7 @@ def timestep_count(share: float | None, total: int) -> int:
         return total
     if isinstance(share, bool) or not isinstance(share, (int, float)) or not 0 < share <= 1:
         raise PolicyInputError(f"timestep_share must be None or a number in (0, 1], got {share!r}")
-    return max(1, math.ceil(share * total))
+    return max(1, math.ceil(round(share * total, 9)))  # 0.07 * 100 is 7.000000000000001
 
 
 class DiffusionPolicy(nn.Module):
