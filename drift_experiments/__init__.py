@@ -1,4 +1,5 @@
-"""DRIFT-DAgger experiments on the MVS tasks: the application built on both libraries.
+"""DRIFT-DAgger experiments on the MVS tasks (and robosuite's Lift and Can): the application built
+on both libraries.
 
 ``drift_envs`` (the environments) and ``drift_policy`` (rank modulation and the DAgger loop)
 know nothing of this package; it puts them together the way the paper's experiments do:
@@ -15,6 +16,8 @@ know nothing of this package; it puts them together the way the paper's experime
 - :mod:`~drift_experiments.report`, :mod:`~drift_experiments.paper`,
   :mod:`~drift_experiments.sweep`, :mod:`~drift_experiments.expert`: plots and tables, the
   paper's tables and their sweeps, the expert's row;
+- :mod:`~drift_experiments.tasks`: each task's env, expert and names, from drift_envs or, for
+  ``lift`` and ``can``, from the robosuite_drift integration (in its own environment);
 - :mod:`~drift_experiments.provenance`: the git commit, package versions and processor every
   result records.
 

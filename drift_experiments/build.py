@@ -8,6 +8,7 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from drift_experiments import tasks
 from drift_experiments.demos import Subset, demos_path, env_kwargs
 from drift_experiments.presets import resolve_rank
 
@@ -32,32 +33,29 @@ def obs_names(settings: Settings) -> dict[str, str]:
     """Policy observation key -> the flat name the env and the datasets use."""
     if settings.obs == "state":
         return {"agent_pos": "agent_pos", "environment_state": "environment_state"}
-    return {"agent_pos": "agent_pos", "viewpoint": "pixels/viewpoint"}
+    camera = tasks.camera(settings.task)
+    return {"agent_pos": "agent_pos", camera: f"pixels/{camera}"}
 
 
 def make_env(settings: Settings, **extra: Any) -> gym.Env:
-    import gymnasium as gym
-
-    import drift_envs
-
-    return gym.make(drift_envs.TASKS[settings.task], **env_kwargs(settings), **extra)
+    return tasks.make_env(settings.task, **env_kwargs(settings), **extra)
 
 
 def make_policy(settings: Settings, env: gym.Env) -> DiffusionPolicy:
     """The reference diffusion policy sized by the settings. It predicts each chunk relative
     to the measured pose, and the gripper's measured opening is hidden from it (with it, the
     policy learns to copy its own last gripper command)."""
-    from drift_envs.spaces import AGENT_POS
     from drift_policy.diffusion import DiffusionPolicy, PolicyConfig
 
     config, space = settings.config, env.observation_space
-    opening = AGENT_POS.labels.index("opening")  # the action has agent_pos's layout
+    opening = tasks.opening_index(settings.task)  # the action has agent_pos's layout
     shapes: dict[str, tuple[int, ...]] = {"agent_pos": space["agent_pos"].shape}
     if settings.obs == "state":
         shapes["environment_state"] = space["environment_state"].shape
     else:
-        h, w, c = space["pixels"]["viewpoint"].shape
-        shapes["viewpoint"] = (c, h, w)
+        camera = tasks.camera(settings.task)
+        h, w, c = space["pixels"][camera].shape
+        shapes[camera] = (c, h, w)
     action_dim = env.action_space.shape[0]
     return DiffusionPolicy(
         PolicyConfig(
@@ -142,7 +140,6 @@ def dagger_config(settings: Settings, r_max: int, cos_threshold: float) -> Dagge
 
 def online_store(settings: Settings) -> Any:
     """The run's online rollouts: reopened when resuming, new otherwise."""
-    import drift_envs
     from drift_envs.data import EpisodeDataset
 
     run_dir = settings.run_folder()
@@ -151,7 +148,7 @@ def online_store(settings: Settings) -> Any:
         return EpisodeDataset.open(path, mode="a")
     return EpisodeDataset.create(
         path,
-        env_id=drift_envs.TASKS[settings.task],
+        env_id=tasks.env_id(settings.task),
         env_kwargs=env_kwargs(settings),
         overwrite=True,
         metadata={"source": f"online rollouts of {settings.algo}, drift_experiments"},
@@ -171,7 +168,6 @@ def make_runner(
     import torch
     from tqdm import tqdm
 
-    import drift_envs
     from drift_envs.data import EpisodeDataset
     from drift_experiments.demos import cached_demonstrations
     from drift_policy.dagger import DaggerRunner
@@ -196,7 +192,7 @@ def make_runner(
         dagger_config(settings, full_rank(policy.noise_net), cos),
         policy,
         env,
-        drift_envs.make_expert(env),
+        tasks.make_expert(settings.task, env),
         demos,
         online,
         obs_names(settings),

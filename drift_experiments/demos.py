@@ -1,5 +1,10 @@
 """The demonstration cache: one dataset per task, observations, count and environment
-version, collected once and shared by every run that asks for it."""
+version, collected once and shared by every run that asks for it.
+
+The MVS tasks' demonstrations are recorded by ``drift_envs.data.collect_expert_episodes``
+(which also stores the state vectors beside pixel observations); the robosuite tasks' by the
+DAgger loop's own expert rollouts (:func:`drift_policy.dagger.run_rollout`), which store what
+the env observes."""
 
 from __future__ import annotations
 
@@ -9,8 +14,12 @@ import shutil
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from drift_experiments import tasks
+
 if TYPE_CHECKING:
-    from drift_envs.data import EpisodeDataset
+    import gymnasium as gym
+
+    from drift_envs.data import Collection, EpisodeDataset
     from drift_experiments.settings import Settings
 
 
@@ -30,17 +39,16 @@ def env_kwargs(settings: Settings) -> dict[str, Any]:
 def demos_path(settings: Settings) -> Path:
     """Where the run's demonstrations are: ``--demos-path``, or the cache
     ``OUT/demos/TASK-OBS[-SIZEpx]-COUNT[-maxSTEPS][-cameraMODE]-envsVERSION.zarr`` (a new version of
-    drift_envs may move the robot's start or the expert, so its demonstrations are new)."""
+    drift_envs may move the robot's start or the expert, so its demonstrations are new; the
+    robosuite tasks end in ``-robosuiteVERSION``, robosuite_drift's version)."""
     if settings.demos_path is not None:
         return Path(settings.demos_path)
-    import drift_envs
-
     config = settings.config
     size = f"-{config.image_size}px" if config.obs != "state" else ""
     steps = f"-max{config.max_episode_steps}" if config.max_episode_steps else ""
     camera = "" if config.camera == "active" else f"-camera{config.camera}"
     name = f"{settings.task}-{config.obs}{size}-{config.demos}{steps}{camera}"
-    name += f"-envs{drift_envs.__version__}"
+    name += f"-{tasks.env_version(settings.task)}"
     return Path(settings.output.out) / "demos" / f"{name}.zarr"
 
 
@@ -48,9 +56,6 @@ def cached_demonstrations(settings: Settings, progress: bool = True) -> EpisodeD
     """The run's demonstrations: at least ``config.demos`` expert episodes (seeds 0, 1, ...),
     collected on first use (failed ones too when ``successful_demos_only`` is off) and reused
     after. Written aside and renamed, so runs started side by side never see half a dataset."""
-    import gymnasium as gym
-
-    import drift_envs
     from drift_envs.data import EpisodeDataset, collect_expert_episodes
 
     path, config = demos_path(settings), settings.config
@@ -62,10 +67,10 @@ def cached_demonstrations(settings: Settings, progress: bool = True) -> EpisodeD
         return dataset
     if settings.demos_path is not None:
         raise FileNotFoundError(f"demos_path {str(path)!r} does not exist")
-    env_id, kwargs = drift_envs.TASKS[settings.task], env_kwargs(settings)
+    env_id, kwargs = tasks.env_id(settings.task), env_kwargs(settings)
     keep_failed = not config.successful_demos_only
     staging = path.with_name(f".{path.name}.{os.getpid()}.collecting")
-    env = gym.make(env_id, **kwargs)
+    env = tasks.make_env(settings.task, **kwargs)
     dataset = EpisodeDataset.create(
         staging,
         env_id=env_id,
@@ -76,9 +81,15 @@ def cached_demonstrations(settings: Settings, progress: bool = True) -> EpisodeD
             "failed_episodes": "kept" if keep_failed else "discarded",
         },
     )
-    result = collect_expert_episodes(
-        env, dataset, config.demos, 0, keep_failed, config.demo_attempts(), progress=progress
-    )
+    if tasks.is_robosuite(settings.task):
+        expert = tasks.make_expert(settings.task, env)
+        result = collect_rollouts(
+            env, expert, dataset, config.demos, keep_failed, config.demo_attempts(), progress
+        )
+    else:
+        result = collect_expert_episodes(
+            env, dataset, config.demos, 0, keep_failed, config.demo_attempts(), progress=progress
+        )
     dataset.update_metadata(collection={**dataclasses.asdict(result), "first_seed": 0})
     dataset.close()
     env.close()
@@ -91,6 +102,38 @@ def cached_demonstrations(settings: Settings, progress: bool = True) -> EpisodeD
     except OSError:  # another run finished the same collection first
         shutil.rmtree(staging, ignore_errors=True)
     return EpisodeDataset.open(path)
+
+
+def collect_rollouts(
+    env: gym.Env,
+    expert: Any,
+    dataset: EpisodeDataset,
+    episodes: int,
+    keep_failed: bool,
+    max_attempts: int,
+    progress: bool = True,
+) -> Collection:
+    """The expert's episodes from ``reset(seed=k)``, k = 0, 1, ..., into ``dataset`` as the
+    DAgger loop records its expert rollouts (every step an expert label), until it holds
+    ``episodes`` (failed ones only with ``keep_failed``) or ``max_attempts`` were made."""
+    from tqdm import tqdm
+
+    from drift_envs.data import Collection
+    from drift_policy.dagger import RolloutConfig, run_rollout
+
+    config = RolloutConfig(obs_names={}, obs_horizon=1)
+    attempts = successes = stored = steps = 0
+    with tqdm(total=episodes, desc="demonstrations", unit="episode", disable=not progress) as bar:
+        while stored < episodes and attempts < max_attempts:
+            episode = run_rollout(env, attempts, "expert", config, expert=expert)
+            attempts += 1
+            successes += episode.success
+            if episode.success or keep_failed:
+                dataset.append(episode)
+                stored += 1
+                steps += len(episode)
+                bar.update(1)
+    return Collection(attempts, successes, stored, steps)
 
 
 class Subset:

@@ -23,9 +23,11 @@ def check(settings: Settings, r_max: int | None = None) -> DaggerConfig:
     """Every rule of the run checked before anything starts: the seed bands and the loop's
     own configuration (decay and tau, ranks, gate). Returns that configuration (in paper
     gate mode with a placeholder threshold: the rule needs the demonstrations)."""
+    from drift_experiments.tasks import check_settings
     from drift_policy.dagger import seeds
 
     config = settings.config
+    check_settings(settings.task, config.camera)
     seeds.check_disjoint(
         settings.seed, config.online_iterations, config.eval_episodes, config.demo_attempts()
     )
@@ -141,7 +143,10 @@ def _film_finished_run(settings: Settings, world: World) -> None:
         runner.env.close()
 
 
-DESCRIPTION = "DRIFT-DAgger and its baselines on an MVS task, headless, resumable."
+DESCRIPTION = (
+    "DRIFT-DAgger and its baselines on an MVS task (or robosuite's lift and can, in "
+    ".venv-robosuite), headless, resumable."
+)
 
 
 def main(argv: list[str] | None = None, prog: str | None = None) -> dict[str, Any]:

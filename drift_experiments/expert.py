@@ -2,11 +2,12 @@
 
 Episode k starts from ``reset(seed=...)`` with the k-th seed of the split
 (:func:`drift_policy.dagger.seeds.evaluation_seeds`: test ``200_000 + k``, validation
-``100_000 + k``), the same seeds the learners are evaluated on, and the expert
-(``drift_envs.make_expert``) acts until the episode ends. Each episode's duration is counted as
-the learners' evaluation counts it (every step until the episode ended, a failure at the step
-cap it ran to), so the figures compare: success rate, and the task duration (the paper's MSD)
-over the successful episodes and over all of them.
+``100_000 + k``), the same seeds the learners are evaluated on, and the task's scripted
+expert (``drift_envs.make_expert``; robosuite_drift's for Lift and Can) acts until the episode
+ends. Each episode's duration is counted as the learners' evaluation counts it (every step
+until the episode ended, a failure at the step cap it ran to), so the figures compare: success
+rate, and the task duration (the paper's MSD) over the successful episodes and over all of
+them.
 
 The result is a JSON file: the settings, the per-seed outcomes, the figures and their
 provenance. If the file already holds the same settings it is read back and nothing runs, so
@@ -31,13 +32,13 @@ class ExpertSettings:
     """The expert's evaluation: where, on which seeds, and where its result goes."""
 
     task: Task = "pick_place"
-    """the task (drift_envs.TASKS)"""
+    """the task (drift_envs.TASKS; lift and can: robosuite_drift.TASKS, in .venv-robosuite)"""
     episodes: int = 30
     """evaluation episodes (the first seeds of the split)"""
     split: Split = "test"
     """evaluation seeds: test (200000 + k, the reported ones) or validation (100000 + k)"""
     max_episode_steps: int | None = None
-    """the episode's step cap (None: the task's 500)"""
+    """the episode's step cap (None: the task's, 500)"""
     out: str = "expert.json"
     """the JSON file of the result (read back instead of recomputed when it holds the same
     settings)"""
@@ -89,17 +90,15 @@ def evaluate_expert(args: ExpertSettings) -> dict[str, Any]:
     if found is not None:
         print(f"the expert's evaluation is cached in {out}: nothing to run")
         return found
-    import gymnasium as gym
-
-    import drift_envs
+    from drift_experiments import tasks
     from drift_policy.dagger.metrics import duration_fields
     from drift_policy.dagger.seeds import evaluation_seeds
 
     kwargs: dict[str, Any] = {"obs_type": "state"}
     if args.max_episode_steps is not None:
         kwargs["max_episode_steps"] = args.max_episode_steps
-    env = gym.make(drift_envs.TASKS[args.task], **kwargs)
-    expert = drift_envs.make_expert(env)
+    env = tasks.make_env(args.task, **kwargs)
+    expert = tasks.make_expert(args.task, env)
     seeds = list(evaluation_seeds(args.split, args.episodes))
     print(f"the expert on {args.task}: {len(seeds)} episodes, {args.split} seeds "
           f"{seeds[0]}-{seeds[-1]}")  # fmt: skip

@@ -8,6 +8,7 @@ decay          HG; D(RR) with the six decays            SR, MBT offline / online
 rmin           D(RR), r_min = r_max/32 .. r_max/4      SR, MBT (and HG as the ratios' reference)
 benchmark      Expert, BC, HG, D(L), D(LR), D(RR),     SR, MSD, NEL, CT
                on pick and place and on microwave
+               (robosuite's lift and can: --task)
 mbt            HG, D(L), D(LR), D(RR)                  SR, MBT offline / online / all
 microwave-rmin the rmin rows on microwave              SR, MBT (and HG as the reference)
 ============== ======================================= ========================================
@@ -36,7 +37,12 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal
 
-TASK_NAMES = {"pick_place": "MVS pick and place", "microwave": "MVS microwave"}
+TASK_NAMES = {
+    "pick_place": "MVS pick and place",
+    "microwave": "MVS microwave",
+    "lift": "robosuite Lift",
+    "can": "robosuite Can",
+}
 Kind = Literal["mbt", "benchmark"]
 MBT_STAGES = ("offline", "online", "all")
 
@@ -92,6 +98,7 @@ HG = ("--algo", "hg-dagger")
 DRR = ("--algo", "drift-dagger")
 SIGMOID_05 = ("--decay", "sigmoid", "--tau", "0.5")
 PNP, MW = "pick_place", "microwave"
+LIFT, CAN = "lift", "can"  # robosuite's: run with --task in .venv-robosuite
 
 # The paper's Table "decay functions" (MVS pick and place; MBT in seconds, RTX 4090).
 DECAY = Table(
@@ -167,28 +174,42 @@ MICROWAVE_RMIN = Table(
 
 BENCHMARK = Table(
     name="benchmark",
-    title="Benchmark comparison (the paper's tab:sim_scenarios, its two MVS tasks)",
+    title="Benchmark comparison (the paper's tab:sim_scenarios: its two MVS tasks; robosuite's "
+    "Lift and Can with --task lift or --task can)",
     kind="benchmark",
     tasks=(PNP, MW),
     first_column="Method",
     paper_setup="pick and place: 100 demonstrations, 100 bootstrapping epochs, 100 online "
-    "iterations; microwave: 75, 35, 100; r_max 2048, r_min 256, sigmoid tau 0.5; "
+    "iterations; microwave: 75, 35, 100; robosuite Lift: 300, 100, 100 (cosine threshold "
+    "0.94); Can: 275, 100, 100 (0.95); r_max 2048, r_min 256, sigmoid tau 0.5; "
     "50 evaluation rollouts",
     rows=(
         Row("expert", "Expert", (), {PNP: _bench("0.92", "3.03 ± 0.69"),
-                                     MW: _bench("1.00", "3.00 ± 0.29")}, expert=True),
+                                     MW: _bench("1.00", "3.00 ± 0.29"),
+                                     LIFT: _bench("1.00", "0.43 ± 0.03"),
+                                     CAN: _bench("0.98", "1.17 ± 0.56")}, expert=True),
         Row("bc", "BC", ("--algo", "bc"), {PNP: _bench("1.00", "2.61 ± 0.23", "4.86", "3.76"),
-                                           MW: _bench("1.00", "3.17 ± 0.75", "4.85", "2.66")}),
+                                           MW: _bench("1.00", "3.17 ± 0.75", "4.85", "2.66"),
+                                           LIFT: _bench("1.00", "0.58 ± 0.61", "1.71", "1.66"),
+                                           CAN: _bench("0.90", "1.52 ± 1.19", "4.06", "3.56")}),
         Row("hg", "HG", HG, {PNP: _bench("1.00", "2.54 ± 0.23", "3.26", "3.30"),
-                             MW: _bench("1.00", "3.43 ± 0.93", "4.01", "2.41")}),
+                             MW: _bench("1.00", "3.43 ± 0.93", "4.01", "2.41"),
+                             LIFT: _bench("0.88", "1.68 ± 1.40", "1.58", "1.62"),
+                             CAN: _bench("0.96", "1.20 ± 0.80", "3.15", "3.30")}),
         Row("d-l", "D(L)", ("--algo", "drift-dagger-lora"),
             {PNP: _bench("0.98", "2.60 ± 0.40", "3.14", "3.01"),
-             MW: _bench("0.92", "3.37 ± 0.78", "3.60", "2.03")}),
+             MW: _bench("0.92", "3.37 ± 0.78", "3.60", "2.03"),
+             LIFT: _bench("1.00", "0.73 ± 0.61", "1.50", "1.48"),
+             CAN: _bench("0.92", "1.33 ± 1.08", "3.25", "3.07")}),
         Row("d-lr", "D(LR)", ("--algo", "drift-dagger-lora-sched"),
             {PNP: _bench("0.58", "3.54 ± 0.84", "3.49", "3.10"),
-             MW: _bench("0.34", "4.73 ± 0.42", "4.85", "2.34")}),
+             MW: _bench("0.34", "4.73 ± 0.42", "4.85", "2.34"),
+             LIFT: _bench("0.54", "2.76 ± 2.17", "1.47", "1.47"),
+             CAN: _bench("0.44", "3.61 ± 1.58", "3.80", "3.20")}),
         Row("d-rr", "D(RR)", DRR, {PNP: _bench("1.00", "2.73 ± 0.50", "3.21", "2.91"),
-                                   MW: _bench("1.00", "3.16 ± 0.60", "3.17", "1.84")}),
+                                   MW: _bench("1.00", "3.16 ± 0.60", "3.17", "1.84"),
+                                   LIFT: _bench("1.00", "0.50 ± 0.21", "1.46", "1.41"),
+                                   CAN: _bench("0.92", "1.42 ± 1.09", "3.34", "2.97")}),
     ),
 )  # fmt: skip
 

@@ -295,9 +295,18 @@ PRESETS: dict[str, RunConfig] = {
 }
 
 # Where a preset differs by task: the paper's microwave runs 75 demonstrations and 35
-# bootstrapping epochs.
+# bootstrapping epochs. robosuite's Lift and Can (the paper's tab:exp_config): 300 and 275
+# demonstrations, 100 bootstrapping epochs and 100 online iterations each, on robosuite's
+# 84 x 84 agentview images (random 76 x 76 crops, as Chi et al. crop robomimic's); the paper's
+# gate rule, which gave it cosine thresholds of 0.94 (Lift) and 0.95 (Can) on its experts'
+# data, is applied to our demonstrations. On the CPU the demonstrations scale with the
+# paper's counts (the cpu preset's 20 per 100 of pick and place): 60 for Lift, 55 for Can.
 TASK_PRESETS: dict[tuple[str, str], RunConfig] = {
     ("paper", "microwave"): dataclasses.replace(_PAPER, demos=75, offline_epochs=35),
+    ("paper", "lift"): dataclasses.replace(_PAPER, demos=300, image_size=84, crop=76),
+    ("paper", "can"): dataclasses.replace(_PAPER, demos=275, image_size=84, crop=76),
+    ("cpu", "lift"): dataclasses.replace(_CPU, demos=60),
+    ("cpu", "can"): dataclasses.replace(_CPU, demos=55),
 }
 
 

@@ -26,9 +26,10 @@ import tyro
 from drift_experiments.presets import PRESETS, RunConfig, check_types, preset_for
 
 # Written out so that --help needs no import of torch or MuJoCo; a test keeps them equal to
-# drift_policy.dagger.ALGORITHMS, drift_envs.TASKS and PRESETS.
+# drift_policy.dagger.ALGORITHMS, drift_experiments.tasks.TASKS (drift_envs.TASKS and
+# robosuite_drift.TASKS) and PRESETS.
 Algo = Literal["bc", "hg-dagger", "drift-dagger", "drift-dagger-lora", "drift-dagger-lora-sched"]
-Task = Literal["pick_place", "microwave", "occluded"]
+Task = Literal["pick_place", "microwave", "occluded", "lift", "can"]
 PresetName = Literal["smoke", "demo", "cpu", "cpu-large", "cpu-pixels", "paper"]
 Split = Literal["validation", "test"]
 VideoChoice = Literal["first", "successes-first"]
@@ -78,7 +79,8 @@ class Settings:
     algo: Algo = "drift-dagger"
     """the algorithm (drift_policy.dagger.ALGORITHMS)"""
     task: Task = "pick_place"
-    """the task (drift_envs.TASKS)"""
+    """the task: an MVS task (drift_envs.TASKS), or robosuite's lift or can (robosuite_drift,
+    in its own environment: make venv-robosuite)"""
     preset: PresetName = "cpu"
     """the configuration the other flags start from (--show-config prints it resolved)"""
     seed: int = 0

@@ -1,10 +1,13 @@
-"""Evaluation episodes of the learner alone, filmed to mp4."""
+"""Evaluation episodes of the learner alone, filmed to mp4: on the MVS tasks the overview and
+the arm camera side by side (``drift_envs.video``), on the robosuite tasks the env's own
+``render()`` (its front camera)."""
 
 from __future__ import annotations
 
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from drift_experiments import tasks
 from drift_experiments.build import make_env
 
 if TYPE_CHECKING:
@@ -13,7 +16,36 @@ if TYPE_CHECKING:
     from drift_experiments.settings import Settings
     from drift_policy.dagger import DaggerRunner
 
-FPS = 25  # every second step of the 50 Hz control
+FPS = 25  # every second step of the MVS tasks' 50 Hz control
+ROBOSUITE_FPS = 10  # every second step of robosuite's 20 Hz control
+
+
+class RenderVideo:
+    """An mp4 of ``env.render()`` frames (imageio + ffmpeg), one per capture."""
+
+    def __init__(self, path: Path, fps: float) -> None:
+        import imageio.v2 as imageio
+
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self._writer = imageio.get_writer(path, fps=fps, macro_block_size=2)
+
+    def capture(self, env: gym.Env) -> None:
+        self._writer.append_data(env.render())
+
+    def __enter__(self) -> RenderVideo:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._writer.close()
+
+
+def _video(path: Path, task: str) -> Any:
+    """The video writer of ``task``'s episodes."""
+    if tasks.is_robosuite(task):
+        return RenderVideo(path, ROBOSUITE_FPS)
+    from drift_envs.video import EpisodeVideo
+
+    return EpisodeVideo(path, fps=FPS)
 
 
 class EveryOther:
@@ -59,7 +91,6 @@ def write_videos(runner: DaggerRunner, settings: Settings) -> list[Path]:
     """
     import torch
 
-    from drift_envs.video import EpisodeVideo
     from drift_policy.dagger import RolloutConfig, run_rollout
 
     env = make_env(settings, render_mode="rgb_array", render_width=320, render_height=240)
@@ -73,7 +104,7 @@ def write_videos(runner: DaggerRunner, settings: Settings) -> list[Path]:
         for seed in film_seeds(settings):
             generator = torch.Generator(device=runner.device).manual_seed(seed)
             path = folder / f"eval_seed{seed}.mp4"
-            with EpisodeVideo(path, fps=FPS) as video:
+            with _video(path, settings.task) as video:
                 episode = run_rollout(
                     env, seed, "learner", config, actor=runner.actor(generator),
                     on_step=EveryOther(video).capture,
