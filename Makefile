@@ -20,6 +20,14 @@ LEROBOT_PYTHON ?= $(shell for p in $$HOME/.pyenv/versions/3.12*/bin/python3.12 $
 LEROBOT_VENV ?= .venv-lerobot
 LEROBOT_TORCH_SPEC ?= torch==2.11.0 torchvision==0.26.0
 LEROBOT_EXTRAS ?= data,policy,lerobot,dev
+# A fourth for robosuite's Lift and Can (the tests marked `robosuite`): robosuite 1.5.2 needs
+# MuJoCo 3.3 (it fails with MuJoCo 4 at the first reset) and pins mink==0.0.5 (numpy < 2), so
+# it is installed with --no-deps beside the pinned set of what it imports, and drift-mvs too
+# (drift_envs' scenes need MuJoCo 4: they are not built there; drift_envs.data is used).
+ROBOSUITE_PYTHON ?= $(PYTHON)
+ROBOSUITE_VENV ?= .venv-robosuite
+ROBOSUITE_SPEC ?= robosuite==1.5.2
+ROBOSUITE_REQUIREMENTS := integrations/robosuite_drift/requirements.txt
 
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
@@ -27,10 +35,12 @@ VISION_BIN := $(VISION_VENV)/bin
 VISION_STAMP := $(VISION_VENV)/.installed
 LEROBOT_BIN := $(LEROBOT_VENV)/bin
 LEROBOT_STAMP := $(LEROBOT_VENV)/.installed
+ROBOSUITE_BIN := $(ROBOSUITE_VENV)/bin
+ROBOSUITE_STAMP := $(ROBOSUITE_VENV)/.installed
 DOCS_STAMP := $(VENV)/.docs-installed
 
-.PHONY: venv venv-vision venv-lerobot test test-fast test-vision test-lerobot lint format docs demo expert-demo bench \
-	bench-rank clean
+.PHONY: venv venv-vision venv-lerobot venv-robosuite test test-fast test-vision test-lerobot \
+	test-robosuite lint format docs demo expert-demo bench bench-rank clean
 
 $(STAMP): pyproject.toml Makefile
 	$(PYTHON) -m venv $(VENV)
@@ -54,16 +64,32 @@ $(LEROBOT_STAMP): pyproject.toml Makefile integrations/lerobot_env_drift_mvs/pyp
 	$(LEROBOT_BIN)/python -m pip install -q -e ".[$(LEROBOT_EXTRAS)]" -e integrations/lerobot_env_drift_mvs
 	touch $(LEROBOT_STAMP)
 
+# The last line steps each task once: numba compiles robosuite's transforms on first use and
+# caches them in the environment (about 10 s, paid here instead of by the first test).
+$(ROBOSUITE_STAMP): pyproject.toml Makefile $(ROBOSUITE_REQUIREMENTS) \
+		integrations/robosuite_drift/pyproject.toml
+	$(ROBOSUITE_PYTHON) -m venv $(ROBOSUITE_VENV)
+	$(ROBOSUITE_BIN)/python -m pip install -q --upgrade pip
+	$(ROBOSUITE_BIN)/python -m pip install -q "$(TORCH_SPEC)" -r $(ROBOSUITE_REQUIREMENTS)
+	$(ROBOSUITE_BIN)/python -m pip install -q --no-deps "$(ROBOSUITE_SPEC)" -e . \
+		-e integrations/robosuite_drift
+	$(ROBOSUITE_BIN)/python -c "import gymnasium as gym, robosuite_drift; \
+		envs = [gym.make(i) for i in robosuite_drift.TASKS.values()]; \
+		[(e.reset(seed=0), e.step(e.action_space.sample())) for e in envs]"
+	touch $(ROBOSUITE_STAMP)
+
 venv: $(STAMP)
 
 venv-vision: $(VISION_STAMP)
 
 venv-lerobot: $(LEROBOT_STAMP)
 
+venv-robosuite: $(ROBOSUITE_STAMP)
+
 ## The whole test suite, slow tests included (what CI runs): everything but the tests marked
 ## `vision` in .venv, then those in .venv-vision (where a missing torchvision fails them).
 test: $(STAMP) $(VISION_STAMP)
-	$(BIN)/python -m pytest -n 2 -m "not vision and not lerobot" $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -n 2 -m "not vision and not lerobot and not robosuite" $(PYTEST_ARGS)
 	DRIFT_REQUIRE_VISION=1 $(VISION_BIN)/python -m pytest -n 2 -m vision $(PYTEST_ARGS)
 	@if [ -n "$(LEROBOT_PYTHON)" ]; then $(MAKE) --no-print-directory test-lerobot; \
 	else echo "No Python 3.12 found: the LeRobot tests did not run (install Python 3.12, then make test-lerobot)"; fi
@@ -76,6 +102,12 @@ test-vision: $(VISION_STAMP)
 test-lerobot: $(LEROBOT_STAMP)
 	DRIFT_REQUIRE_LEROBOT=1 $(LEROBOT_BIN)/python -m pytest -n 2 -m lerobot $(PYTEST_ARGS)
 	DRIFT_REQUIRE_LEROBOT=1 $(LEROBOT_BIN)/python -m pytest -n 2 tests/test_docs.py -k lerobot.md $(PYTEST_ARGS)
+
+## Only the tests marked `robosuite` (and the robosuite page's code), in .venv-robosuite.
+test-robosuite: $(ROBOSUITE_STAMP)
+	DRIFT_REQUIRE_ROBOSUITE=1 $(ROBOSUITE_BIN)/python -m pytest -n 2 -m robosuite $(PYTEST_ARGS)
+	DRIFT_REQUIRE_ROBOSUITE=1 $(ROBOSUITE_BIN)/python -m pytest -n 2 tests/test_docs.py \
+		-k robosuite.md $(PYTEST_ARGS)
 
 ## Everything but the slow tests.
 test-fast: $(STAMP)
@@ -118,4 +150,4 @@ bench-rank: $(STAMP)
 	$(BIN)/python benchmarks/policy_step.py --preset unet-32 unet-128
 
 clean:
-	rm -rf $(VENV) $(VISION_VENV) build dist .pytest_cache
+	rm -rf $(VENV) $(VISION_VENV) $(ROBOSUITE_VENV) build dist .pytest_cache

@@ -173,6 +173,11 @@ FORBIDDEN = [
     ("drift_envs", "drift_experiments", "the library knows nothing of the application"),
     ("drift_envs", "drift_policy", "the environments do not need the policy side"),
     ("drift_envs", "torch", "the environments do not need torch"),
+    ("drift_envs", "robosuite", "robosuite's tasks live in integrations/robosuite_drift"),
+    ("drift_envs", "robosuite_drift", "robosuite's tasks live in integrations/robosuite_drift"),
+    ("drift_policy", "robosuite", "drift_policy works with any environment"),
+    ("drift_policy", "robosuite_drift", "drift_policy works with any environment"),
+    ("drift_experiments", "robosuite", "the application reaches robosuite by robosuite_drift"),
     ("drift_envs.tasks", "drift_envs.experts", "tasks do not know their experts"),
     ("drift_envs.ik.backend", "mink", "the backend-neutral IK module is backend-neutral"),
     ("drift_envs.ik.backend", "placo", "the backend-neutral IK module is backend-neutral"),
@@ -191,6 +196,7 @@ FORBIDDEN_TRANSITIVELY = [
     ("drift_envs.ik.placo_backend", "mink", "the placo backend loads without mink"),
     ("drift_experiments.settings", "torch", "a command line parses without torch"),
     ("drift_experiments.settings", "mujoco", "a command line parses without MuJoCo"),
+    ("drift_experiments.settings", "robosuite_drift", "a command line parses without robosuite"),
 ]
 
 

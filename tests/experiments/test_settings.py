@@ -17,7 +17,7 @@ import pytest
 import tyro
 
 import drift_envs
-from drift_experiments import PRESETS, Output, RunConfig, Settings, build, presets, settings
+from drift_experiments import PRESETS, Output, RunConfig, Settings, build, presets, settings, tasks
 from drift_experiments.experiment import check, show_config
 from drift_experiments.settings import parse_settings
 from drift_policy.dagger import ALGORITHMS
@@ -153,7 +153,8 @@ def test_the_written_choices_match_the_libraries():
     assert set(typing.get_args(settings.Algo)) == set(ALGORITHMS)
     for name, algorithm in ALGORITHMS.items():
         assert settings.default_decay(name) == algorithm.default_decay, name
-    assert set(typing.get_args(settings.Task)) == set(drift_envs.TASKS)
+    assert list(typing.get_args(settings.Task)) == list(tasks.TASKS)
+    assert tuple(drift_envs.TASKS) == tasks.MVS_TASKS  # robosuite_drift.TASKS: tests/robosuite
     assert list(typing.get_args(settings.PresetName)) == list(PRESETS)
     for name in typing.get_args(presets.Obs):
         assert name in drift_envs.mvs_env.OBS_TYPES
@@ -235,3 +236,20 @@ def test_refused_settings_stop_the_command_before_anything_starts(tmp_path):
     assert done.returncode != 0 and "Traceback" not in done.stderr
     assert "the settings are refused: r_min=65 is above r_max=64" in done.stderr
     assert not any(tmp_path.iterdir())  # no demonstrations collected, no run folder
+
+
+def test_robosuite_tasks_refuse_the_fixed_camera_control():
+    config = dataclasses.replace(presets.preset_for("smoke", "lift"), camera="fixed")
+    with pytest.raises(ValueError, match="has a fixed camera already"):
+        check(Settings(task="lift", preset="smoke", config=config))
+
+
+def test_a_robosuite_task_without_robosuite_says_how_to_build_its_environment():
+    import importlib.util
+
+    if importlib.util.find_spec("robosuite_drift") is not None:
+        pytest.skip("robosuite_drift is installed here (.venv-robosuite)")
+    with pytest.raises(ImportError, match="make venv-robosuite"):
+        tasks.env_id("can")
+    with pytest.raises(ValueError, match="no task 'stack'"):
+        tasks.is_robosuite("stack")
