@@ -30,6 +30,7 @@ nav:
   - Performance: performance.md
   - Multi-GPU: multi-gpu.md
   - LeRobot: lerobot.md
+  - robosuite: robosuite.md
   - Reproducing the paper: reproducing.md
   - Changelog: changelog.md
   - API reference:
