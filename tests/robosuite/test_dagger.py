@@ -76,7 +76,10 @@ def test_every_algorithm_runs_on_lift(out, tmp_path, algo):
 
 def test_can_runs_with_pixels_and_films_its_evaluations(out, tmp_path):
     run_dir = tmp_path / "can"
-    summary = run(smoke(out, run_dir, "can", "drift-dagger", videos=1, obs="pixels_agent_pos"))
+    # One online iteration and one evaluation episode: images cost (25 ms a step on a CPU).
+    settings = smoke(out, run_dir, "can", "drift-dagger", videos=1, obs="pixels_agent_pos",
+                     online_iterations=1, eval_episodes=1, eval_batch=1)  # fmt: skip
+    summary = run(settings)
     store = EpisodeDataset.open(run_dir / "online.zarr")
     frames = store.read(0, "observations/pixels/agentview")
     assert frames.shape == (store.lengths[0], 16, 16, 3) and frames.dtype == np.uint8

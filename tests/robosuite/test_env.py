@@ -50,6 +50,7 @@ def test_the_task_names_are_drift_experiments(task):
 
 @pytest.mark.parametrize("obs_type", rs_env.OBS_TYPES)
 def test_gymnasiums_checker_passes(task, obs_type):
+    """check_env, and the observations' layout: the state vectors, or the agentview image."""
     env = make(task, obs_type=obs_type, render_mode="rgb_array", render_width=64,
                render_height=48)  # fmt: skip
     try:
@@ -112,13 +113,18 @@ def test_a_far_target_is_approached_at_most_five_centimetres_a_step(task):
         base = env.unwrapped
         start = base.eef_pose()[0]
         action = hold(env)
-        action[:3] = start + np.array([0.0, 0.0, -0.3])  # 30 cm below: several steps away
+        offset = np.array([0.3, 0.0, -0.1])  # far: several steps away
+        action[:3] = start + offset
         for _ in range(3):
             before = base.eef_pose()[0]
             env.step(action)
             moved = base.eef_pose()[0] - before
             assert np.abs(moved).max() <= rs_env.MAX_STEP_M + 1e-3
-        assert base.eef_pose()[0][2] < start[2] - 0.02  # it went down
+        # Straight toward it: the motion is scaled down whole, not clipped per axis (which
+        # would send it down at 45 degrees).
+        moved = base.eef_pose()[0] - start
+        cosine = moved @ offset / (np.linalg.norm(moved) * np.linalg.norm(offset))
+        assert cosine > 0.97, (moved, cosine)
         # A target outside the workspace is clipped to it, not refused.
         action[:3] = [5.0, -5.0, 5.0]
         env.step(action)
@@ -146,10 +152,27 @@ def test_holding_the_pose_keeps_it(task):
         env.close()
 
 
+def test_the_rotation_helpers():
+    quat = rotations.gripper_down(0.4)
+    np.testing.assert_allclose(rotations.same_side(-quat, rotations.GRIPPER_DOWN), quat)
+    assert rotations.scalar_positive(np.array([0.0, 0.0, 1.0, -0.1]))[3] > 0
+    for yaw in np.linspace(-3.0, 3.0, 13):  # any top-down grasp below half a turn
+        turned = rotations.gripper_down(yaw)
+        assert np.dot(turned, rotations.GRIPPER_DOWN) > 0
+        turn = rotations.yaw_of(turned) - rotations.yaw_of(rotations.GRIPPER_DOWN)
+        assert np.cos(turn - yaw) == pytest.approx(1.0)  # the same angle, up to a full turn
+    matrix = rotations.axis_of(rotations.GRIPPER_DOWN, 0), rotations.axis_of(quat, 2)
+    np.testing.assert_allclose(matrix[0], [0.0, 1.0, 0.0], atol=1e-12)  # fingers close along y
+    np.testing.assert_allclose(matrix[1], [0.0, 0.0, -1.0], atol=1e-12)  # pointing down
+    # The rotation vector from one orientation to another turns the first into the second.
+    start = rotations.GRIPPER_DOWN_MATRIX
+    np.testing.assert_allclose(rotations.rotation_to(quat, start), [0.0, 0.0, 0.4], atol=1e-9)
+
+
 def test_quaternions_are_on_one_side(task):
     env = make(task)
     try:
-        for seed in range(3):
+        for seed in range(8):  # the object's heading is drawn: both signs of w come up
             obs, _ = env.reset(seed=seed)
             quat = obs["agent_pos"][3:7]
             assert np.isclose(np.linalg.norm(quat), 1.0, atol=1e-5)
@@ -188,6 +211,8 @@ def test_bad_arguments_are_refused_by_name():
         rs_env.RobosuiteEnv("stack")
     with pytest.raises(ValueError, match="render_camera must be one of"):
         rs_env.RobosuiteEnv("lift", render_camera="nowhere")
+    with pytest.raises(ValueError, match="render_quality must be one of"):
+        rs_env.RobosuiteEnv("lift", render_quality="best")
     with pytest.raises(TypeError, match="needs a robosuite_drift environment"):
         robosuite_drift.make_expert(gym.make("CartPole-v1"))
 

@@ -18,8 +18,9 @@ object's position, its orientation (x, y, z, w, ``w >= 0``) and the grip site's 
 the object's: the three parts of the ``object`` observation that robomimic's Lift data holds
 (Can uses the same three, in the same layout). ``obs_type="pixels_agent_pos"``: the
 ``agentview`` camera's image (``pixels/agentview``, ``height`` x ``width``, 84 x 84 by default)
-and ``agent_pos``. Quaternions are put on one side (:mod:`robosuite_drift.rotations`), so equal
-orientations read as equal numbers.
+and ``agent_pos``, rendered by MuJoCo (EGL on a headless machine) without shadows and
+reflections unless ``render_quality="pretty"``. Quaternions are put on one side
+(:mod:`robosuite_drift.rotations`), so equal orientations read as equal numbers.
 
 **Episodes** end (``terminated``) when robosuite's own ``_check_success`` holds, which is also
 ``info["is_success"]``; the step cap (500 by default, ``max_episode_steps``) truncates.
@@ -45,6 +46,10 @@ from robosuite_drift import rotations
 #: The robosuite environment class of each task.
 TASK_CLASSES = {"lift": "Lift", "can": "PickPlaceCan"}
 OBS_TYPES = ("state", "pixels_agent_pos")
+#: As drift_envs' render_quality: "fast" renders without shadows, reflections and
+#: multisampling (a quarter of the cost on a CPU's software renderer: 14 against 56 ms for an
+#: 84 x 84 agentview frame); "pretty" as robosuite renders.
+QUALITIES = ("fast", "pretty")
 CAMERA = "agentview"
 CONTROL_FREQ = 20  # Hz: robosuite's default and robomimic's data
 #: The seed robosuite builds its model with (the episodes' randomness follows reset's seed).
@@ -126,7 +131,8 @@ def _check_size(name: str, value: Any) -> int:
 class RobosuiteEnv(gym.Env):
     """One robosuite task (``"lift"`` or ``"can"``) behind the Gymnasium API; see the module
     docstring for its spaces. ``render()`` (``render_mode="rgb_array"``) films
-    ``render_camera`` at ``render_width`` x ``render_height``."""
+    ``render_camera`` at ``render_width`` x ``render_height``; ``render_quality`` applies to
+    every image, the observations' too."""
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": CONTROL_FREQ}
 
@@ -141,6 +147,7 @@ class RobosuiteEnv(gym.Env):
         render_width: int = 256,
         render_height: int = 256,
         render_camera: str = "frontview",
+        render_quality: str = "fast",
     ) -> None:
         self.task = _check_choice("task", task, tuple(TASK_CLASSES))
         self.obs_type = _check_choice("obs_type", obs_type, OBS_TYPES)
@@ -151,6 +158,7 @@ class RobosuiteEnv(gym.Env):
             _check_choice("render_mode", render_mode, tuple(self.metadata["render_modes"]))
         self.render_mode = render_mode
         self.render_camera = render_camera
+        self.render_quality = _check_choice("render_quality", render_quality, QUALITIES)
         robosuite = import_robosuite()
         self.sim_env = robosuite.make(
             TASK_CLASSES[task],
@@ -180,6 +188,8 @@ class RobosuiteEnv(gym.Env):
         self.object = self.sim_env.cube if task == "lift" else self._can()
         self._object_body = self._model.body(self.object.root_body).id
         self._renderers: dict[tuple[int, int], Any] = {}
+        if self.render_quality == "fast":
+            self._model.vis.quality.offsamples = 0
         self.action_space = spaces.Box(
             np.concatenate([WORKSPACE_LOW, -np.ones(5)]).astype(np.float32),
             np.concatenate([WORKSPACE_HIGH, np.ones(5)]).astype(np.float32),
@@ -306,6 +316,9 @@ class RobosuiteEnv(gym.Env):
             renderer = mujoco.Renderer(self._model, height=height, width=width)
             self._renderers[width, height] = renderer
         renderer.update_scene(self._data, camera=camera)
+        if self.render_quality == "fast":
+            flags = renderer.scene.flags
+            flags[mujoco.mjtRndFlag.mjRND_SHADOW] = flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
         return renderer.render().copy()
 
     def close(self) -> None:
