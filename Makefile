@@ -103,9 +103,11 @@ test-lerobot: $(LEROBOT_STAMP)
 	DRIFT_REQUIRE_LEROBOT=1 $(LEROBOT_BIN)/python -m pytest -n 2 -m lerobot $(PYTEST_ARGS)
 	DRIFT_REQUIRE_LEROBOT=1 $(LEROBOT_BIN)/python -m pytest -n 2 tests/test_docs.py -k lerobot.md $(PYTEST_ARGS)
 
-## Only the tests marked `robosuite` (and the robosuite page's code), in .venv-robosuite.
+## Only the tests marked `robosuite` (and the robosuite page's code), in .venv-robosuite (the
+## other test folders need MuJoCo 4 and mink, which it does not have).
 test-robosuite: $(ROBOSUITE_STAMP)
-	DRIFT_REQUIRE_ROBOSUITE=1 $(ROBOSUITE_BIN)/python -m pytest -n 2 -m robosuite $(PYTEST_ARGS)
+	DRIFT_REQUIRE_ROBOSUITE=1 $(ROBOSUITE_BIN)/python -m pytest -n 2 -m robosuite tests/robosuite \
+		$(PYTEST_ARGS)
 	DRIFT_REQUIRE_ROBOSUITE=1 $(ROBOSUITE_BIN)/python -m pytest -n 2 tests/test_docs.py \
 		-k robosuite.md $(PYTEST_ARGS)
 

@@ -86,8 +86,8 @@ def test_can_runs_with_pixels_and_films_its_evaluations(out, tmp_path):
     assert frames.std() > 0
     assert (run_dir / "videos" / "eval_seed200000.mp4").stat().st_size > 1000
     assert summary["final_rank"] == 8
-    settings = json.loads((run_dir / "settings.json").read_text())
-    assert settings["task"] == "can" and settings["obs"] == "pixels_agent_pos"
+    experiment = json.loads((run_dir / "settings.json").read_text())["experiment"]
+    assert experiment["task"] == "can" and experiment["obs"] == "pixels_agent_pos"
 
 
 def test_the_expert_row_evaluates_the_scripted_expert(tmp_path):
