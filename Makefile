@@ -87,10 +87,13 @@ venv-lerobot: $(LEROBOT_STAMP)
 venv-robosuite: $(ROBOSUITE_STAMP)
 
 ## The whole test suite, slow tests included (what CI runs): everything but the tests marked
-## `vision` in .venv, then those in .venv-vision (where a missing torchvision fails them).
+## `vision`, `lerobot` and `robosuite` in .venv, then those in .venv-vision (where a missing
+## torchvision fails them), .venv-robosuite (building it and its tests: about 3 minutes on a
+## free 2-core machine) and .venv-lerobot where a Python 3.12 is found.
 test: $(STAMP) $(VISION_STAMP)
 	$(BIN)/python -m pytest -n 2 -m "not vision and not lerobot and not robosuite" $(PYTEST_ARGS)
 	DRIFT_REQUIRE_VISION=1 $(VISION_BIN)/python -m pytest -n 2 -m vision $(PYTEST_ARGS)
+	$(MAKE) --no-print-directory test-robosuite
 	@if [ -n "$(LEROBOT_PYTHON)" ]; then $(MAKE) --no-print-directory test-lerobot; \
 	else echo "No Python 3.12 found: the LeRobot tests did not run (install Python 3.12, then make test-lerobot)"; fi
 
