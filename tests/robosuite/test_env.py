@@ -156,9 +156,9 @@ def test_the_rotation_helpers():
     quat = rotations.gripper_down(0.4)
     np.testing.assert_allclose(rotations.same_side(-quat, rotations.GRIPPER_DOWN), quat)
     assert rotations.scalar_positive(np.array([0.0, 0.0, 1.0, -0.1]))[3] > 0
-    for yaw in np.linspace(-3.0, 3.0, 13):  # any top-down grasp below half a turn
+    for yaw in np.linspace(-6.0, 6.0, 25):  # any turn, beyond half a turn too
         turned = rotations.gripper_down(yaw)
-        assert np.dot(turned, rotations.GRIPPER_DOWN) > 0
+        assert np.dot(turned, rotations.GRIPPER_DOWN) > 0  # on the reference's side
         turn = rotations.yaw_of(turned) - rotations.yaw_of(rotations.GRIPPER_DOWN)
         assert np.cos(turn - yaw) == pytest.approx(1.0)  # the same angle, up to a full turn
     matrix = rotations.axis_of(rotations.GRIPPER_DOWN, 0), rotations.axis_of(quat, 2)
@@ -192,7 +192,10 @@ def test_quaternions_are_on_one_side(task):
 
 @pytest.mark.parametrize(
     ("action", "message"),
-    [(np.zeros(7), "shape"), (np.full(8, np.nan), "non-finite entries: x=nan")],
+    [
+        (np.zeros(7), r"action must have shape \(8,\), got \(7,\)"),
+        (np.full(8, np.nan), "non-finite entries: x=nan"),
+    ],
 )
 def test_malformed_actions_are_refused_by_name(action, message):
     env = make("lift")

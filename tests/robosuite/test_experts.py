@@ -51,7 +51,7 @@ def task_env(request):
 
 def test_make_expert_gives_each_task_its_expert(task_env):
     task, _, expert = task_env
-    assert type(expert) is experts.EXPERTS[task]
+    assert type(expert) is {"lift": experts.LiftExpert, "can": experts.CanExpert}[task]
 
 
 def test_the_expert_succeeds_on_the_test_seeds(task_env):
@@ -64,25 +64,93 @@ def test_the_expert_succeeds_on_the_test_seeds(task_env):
 
 def test_the_expert_recovers_from_a_learners_random_actions(task_env):
     _, env, expert = task_env
-    results = [episode(env, expert, seed, learner_steps=40) for seed in (7, 8)]
-    assert all(r["success"] for r in results), results
+    result = episode(env, expert, 7, learner_steps=40)
+    assert result["success"], result
 
 
-def test_the_expert_starts_over_after_a_grasp_on_nothing():
-    """Closed in mid-air, the fingers touch nothing: the expert opens and grasps again."""
+def test_the_expert_takes_over_after_a_learner_pushed_the_object(task_env):
+    """As in a gated rollout: the expert proposes an action at every learner step (not
+    executed) while the learner sweeps the object aside, then takes over where it lies."""
+    _, env, expert = task_env
+    env.reset(seed=8)
+    expert.reset()
+    base = env.unwrapped
+    start = base.object_pose()[0].copy()
+    for offset, gripper, steps in (((0.1, 0, 0.1), -1.0, 15), ((0.1, 0, 0), -1.0, 15),
+                                   ((-0.1, 0, 0), 1.0, 20)):  # fmt: skip
+        for _ in range(steps):
+            expert.act()  # the gate's proposal
+            target = start + np.asarray(offset)
+            env.step(np.concatenate([target, base.eef_quat(), [gripper]]).astype(np.float32))
+    assert np.linalg.norm(base.object_pose()[0][:2] - start[:2]) > 0.04  # pushed away
+    done, info = False, {}
+    while not done:
+        _, _, terminated, truncated, info = env.step(expert.act())
+        done = terminated or truncated
+    assert info["is_success"]
+
+
+def move_to(env: gym.Env, offset: np.ndarray, gripper: float, steps: int = 40) -> None:
+    """Drive the grip site to the object's position plus ``offset`` (as a learner might)."""
+    base = env.unwrapped
+    for _ in range(steps):
+        target = base.object_pose()[0] + offset
+        env.step(np.concatenate([target, base.eef_quat(), [gripper]]).astype(np.float32))
+
+
+def test_the_expert_opens_a_closed_gripper_before_it_descends():
+    """Left centred above the cube with the fingers closed, the expert opens them first (a
+    descent with closed fingers would end on the cube's top), then grasps."""
     env = gym.make(robosuite_drift.TASKS["lift"])
     expert = robosuite_drift.make_expert(env)
     try:
 
-        def close_above_the_cube(env: gym.Env) -> None:
+        def closed_above_the_cube(env: gym.Env) -> None:
+            move_to(env, np.array([0.0, 0.0, 0.05]), gripper=1.0)
             base = env.unwrapped
-            position, _ = base.eef_pose()
-            for _ in range(10):
-                env.step(np.concatenate([position, base.eef_quat(), [1.0]]))
+            offset = base.eef_pose()[0] - base.object_pose()[0]
+            assert np.linalg.norm(offset[:2]) < experts.REACHED
             assert base.opening() < experts.OPEN_ENOUGH and not base.is_grasping()
 
-        result = episode(env, expert, 3, prepare=close_above_the_cube)
+        env.reset(seed=3)
+        closed_above_the_cube(env)
+        expert.reset()
+        height = env.unwrapped.eef_pose()[0][2]
+        first = expert.act()
+        assert first[7] == experts.OPEN and first[2] >= height - 1e-6  # opens, not lower
+        result = episode(env, expert, 3, prepare=closed_above_the_cube)
         assert result["success"], result
+    finally:
+        env.close()
+
+
+def test_the_expert_rises_before_it_moves_over_the_object(task_env):
+    """Left low beside the object, the expert goes straight up first (not across it)."""
+    _, env, expert = task_env
+    env.reset(seed=4)
+    move_to(env, np.array([0.0, 0.07, 0.0]), gripper=-1.0)
+    expert.reset()
+    position = env.unwrapped.eef_pose()[0]
+    target = expert.act()
+    np.testing.assert_allclose(target[:2], position[:2], atol=1e-6)
+    assert target[2] > position[2]
+
+
+def test_a_grasp_that_closed_on_nothing_opens_and_starts_over():
+    """Closing at the grasp point for three times the closing steps with no pad touching the
+    cube (it was moved away): the expert opens, rises and forgets the grasp."""
+    env = gym.make(robosuite_drift.TASKS["lift"])
+    expert = robosuite_drift.make_expert(env)
+    try:
+        env.reset(seed=5)
+        move_to(env, np.zeros(3), gripper=-1.0)  # the open fingers around the cube
+        base = env.unwrapped
+        assert not base.is_grasping()
+        expert.reset()
+        expert.closing = 3 * experts.CLOSE_STEPS  # as if it had closed that long in vain
+        position = base.eef_pose()[0]
+        target = expert.act()
+        assert target[7] == experts.OPEN and target[2] > position[2] and expert.closing == 0
     finally:
         env.close()
 
