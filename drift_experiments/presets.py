@@ -296,7 +296,13 @@ PRESETS: dict[str, RunConfig] = {
 }
 
 # Where a preset differs by task: the paper's microwave runs 75 demonstrations and 35
-# bootstrapping epochs. The occluded task from pixels learns little from 20 demonstrations
+# bootstrapping epochs. robosuite's Lift and Can (the paper's tab:exp_config): 300 and 275
+# demonstrations, 100 bootstrapping epochs and 100 online iterations each, on robosuite's
+# 84 x 84 agentview images (random 76 x 76 crops, as Chi et al. crop robomimic's); the paper's
+# gate rule, which gave it cosine thresholds of 0.94 (Lift) and 0.95 (Can) on its experts'
+# data, is applied to our demonstrations. On the CPU the demonstrations scale with the
+# paper's counts (the cpu preset's 20 per 100 of pick and place): 60 for Lift, 55 for Can.
+# The occluded task from pixels learns little from 20 demonstrations
 # (3 % success after bootstrapping, 17 % after 40 iterations, validation seeds); with 50
 # demonstrations and 60 iterations of one pass each it reaches 23 % and 33 % in 45 minutes,
 # 100 demonstrations, 30 epochs and 40 iterations 23 % and 37 % in 52: chosen on validation
@@ -306,6 +312,10 @@ TASK_PRESETS: dict[tuple[str, str], RunConfig] = {
     ("cpu-pixels", "occluded"): dataclasses.replace(
         PRESETS["cpu-pixels"], demos=50, online_iterations=60, online_epochs=1.0
     ),
+    ("paper", "lift"): dataclasses.replace(_PAPER, demos=300, image_size=84, crop=76),
+    ("paper", "can"): dataclasses.replace(_PAPER, demos=275, image_size=84, crop=76),
+    ("cpu", "lift"): dataclasses.replace(_CPU, demos=60),
+    ("cpu", "can"): dataclasses.replace(_CPU, demos=55),
 }
 
 
