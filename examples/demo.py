@@ -1,7 +1,8 @@
-"""Headless rollout of the scripted pick-and-place expert: writes an mp4, prints the success.
+"""Headless rollout of a task's scripted expert: writes an mp4, prints the success.
 
-    python examples/demo.py                    # one episode, seed 0, runs/demo.mp4
+    python examples/demo.py                    # pick and place, one episode, seed 0, runs/demo.mp4
     python examples/demo.py --episodes 5 --pretty
+    python examples/demo.py --task occluded --out runs/occluded.mp4
 
 The video shows the fixed ``overview`` camera next to the arm camera's ``viewpoint`` image
 (the policy's observation, scaled up), each labelled.
@@ -11,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import gymnasium as gym
 import numpy as np
@@ -24,6 +26,8 @@ from drift_envs.video import EpisodeVideo
 class Args:
     """Which episodes to film, and how."""
 
+    task: Literal["pick_place", "microwave", "occluded"] = "pick_place"
+    """the task (drift_envs.TASKS)"""
     seed: int = 0
     """reset seed of the first episode (episode k resets with seed + k)"""
     episodes: int = 1
@@ -43,7 +47,7 @@ class Args:
 def main(args: Args) -> list[bool]:
     # EpisodeVideo renders the overview camera itself (480 x 360), so no render_mode is needed.
     env = gym.make(
-        "DriftMVS-PickPlace-v0",
+        drift_envs.TASKS[args.task],
         width=120,
         height=90,
         render_quality="pretty" if args.pretty else "fast",
@@ -51,6 +55,7 @@ def main(args: Args) -> list[bool]:
     expert = drift_envs.make_expert(env)
     out = Path(args.out)
     successes = []
+    print(f"filming the expert on {env.spec.id}")
     with EpisodeVideo(out, fps=50 / args.frame_every) as video:
         for episode in range(args.episodes):
             env.reset(seed=args.seed + episode)

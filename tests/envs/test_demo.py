@@ -24,3 +24,33 @@ def test_demo_writes_a_video_and_reports_success(tmp_path):
     assert 40 < len(frames) < 250  # every second step of a 100-500 step episode
     # The 480 x 360 overview and the 120 x 90 viewpoint scaled 4x.
     assert frames[0].shape[:2] == (360, 480 + 4 * 120)
+
+
+def test_demo_films_the_task_it_is_given(tmp_path):
+    out = tmp_path / "occluded.mp4"
+    done = subprocess.run(
+        [sys.executable, str(SCRIPT), "--task", "occluded", "--out", str(out), "--seed", "1"],
+        capture_output=True, text=True,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "DriftMVS-Occluded-v0" in done.stdout
+    assert "episode 0 (seed 1): success=True" in done.stdout
+    assert len(list(imageio.get_reader(out))) > 40
+
+
+def test_demo_choices_match_the_registered_tasks():
+    import typing
+
+    import drift_envs
+
+    spec = typing.get_type_hints(_load_args())["task"]
+    assert set(typing.get_args(spec)) == set(drift_envs.TASKS)
+
+
+def _load_args():
+    import importlib.util
+
+    module_spec = importlib.util.spec_from_file_location("demo_script", SCRIPT)
+    module = importlib.util.module_from_spec(module_spec)
+    module_spec.loader.exec_module(module)
+    return module.Args
