@@ -35,22 +35,21 @@ def test_demo_films_the_task_it_is_given(tmp_path):
     assert done.returncode == 0, done.stderr[-3000:]
     assert "DriftMVS-Occluded-v0" in done.stdout
     assert "episode 0 (seed 1): success=True" in done.stdout
-    assert len(list(imageio.get_reader(out))) > 40
+    assert sum(1 for _ in imageio.get_reader(out)) > 40
 
 
 def test_demo_choices_match_the_registered_tasks():
+    import importlib.util
     import typing
 
     import drift_envs
 
-    spec = typing.get_type_hints(_load_args())["task"]
-    assert set(typing.get_args(spec)) == set(drift_envs.TASKS)
-
-
-def _load_args():
-    import importlib.util
-
     module_spec = importlib.util.spec_from_file_location("demo_script", SCRIPT)
     module = importlib.util.module_from_spec(module_spec)
-    module_spec.loader.exec_module(module)
-    return module.Args
+    sys.modules["demo_script"] = module  # dataclasses and typing look the module up
+    try:
+        module_spec.loader.exec_module(module)
+        choices = typing.get_args(typing.get_type_hints(module.Args)["task"])
+    finally:
+        del sys.modules["demo_script"]
+    assert set(choices) == set(drift_envs.TASKS)
