@@ -1,11 +1,15 @@
 """results/README.md indexes results/: every folder and table under results/ is named there
 (run folders through their group), every path it names exists, and no two tables share a file
-name."""
+name; git ignores no file under results/ (a clean checkout would lack it)."""
 
 from __future__ import annotations
 
 import re
+import shutil
+import subprocess
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = "results"
@@ -85,6 +89,21 @@ def test_every_path_the_index_names_exists():
     named = named_paths((ROOT / RESULTS / INDEX).read_text())
     assert len(named) >= 20
     assert missing_targets(ROOT, named) == []
+
+
+def ignored_by_git(repo: Path) -> list[str]:
+    """Files under results/ that git ignores: present here, absent from a clean checkout."""
+    out = subprocess.run(
+        ["git", "ls-files", "--others", "--ignored", "--exclude-standard", RESULTS],
+        cwd=repo, capture_output=True, text=True, check=True,
+    )  # fmt: skip
+    return out.stdout.split()
+
+
+def test_no_file_under_results_is_ignored_by_git():
+    if shutil.which("git") is None or not (ROOT / ".git").exists():
+        pytest.skip("not a git checkout")
+    assert ignored_by_git(ROOT) == []
 
 
 def test_no_two_tables_share_a_file_name():
