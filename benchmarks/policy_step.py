@@ -4,6 +4,7 @@
     python benchmarks/policy_step.py --preset unet-256 --rounds 7
     python benchmarks/policy_step.py --preset unet-32 --adam       # Adam implementations
     python benchmarks/policy_step.py --preset unet-32 --profile 64 # op tables of two steps
+    python benchmarks/policy_step.py --preset unet-128 --phases    # where the step's time goes
     python benchmarks/policy_step.py --preset unet-32 unet-128 --macs  # arithmetic, no timing
     python benchmarks/policy_step.py --preset unet-128 --divisors 8 --policies uniform relative
     python benchmarks/policy_step.py --preset unet-128 --horizon 64 --batch 32
@@ -33,6 +34,13 @@ the loop acts and evaluates with) for one observation (a rollout) and ten (an ev
 wave), and of the modulated policy itself. The goal column holds the project's targets for
 the step ratio (:data:`GOALS`), where one is set for that size, horizon, batch and policy.
 
+``--phases`` splits the step into what it runs one after the other: ``zero_grad``, the loss's
+forward outside the U-Net (observation encoder, normaliser, DDPM noising, the loss itself), the
+U-Net's forward (timed by hooks on ``noise_net``), ``backward``, the optimizer step and the
+EMA update; per configuration the median milliseconds of each phase over the rounds (plain
+and each configuration in turn, as above) and each phase's ratio to plain's. A phase whose time
+does not fall with the rank is what keeps the step's ratio above the layers'.
+
 ``--macs`` times nothing: it counts the multiply-adds of the modulated layers in one training
 step (forward, input gradient, weight or factor gradients; batch-norm, activations, the
 encoder and the optimizer are left out), plain against the path each layer would take at each
@@ -46,6 +54,7 @@ from __future__ import annotations
 import argparse
 import copy
 import dataclasses
+import statistics
 import sys
 import time
 from collections.abc import Callable
@@ -118,6 +127,7 @@ class Args:
     inference: bool = True
     adam: bool = False
     profile: int | None = None
+    phases: bool = False
     macs: bool = False
     compile: bool = False
     path: str = "auto"
@@ -416,6 +426,96 @@ def multiply_adds(name: str, args: Args, device: torch.device) -> tuple[list[str
     return lines, results
 
 
+PHASES = ("zero_grad", "loss outside the U-Net", "U-Net forward", "backward", "optimizer", "EMA")
+
+
+def phase_fn(config: Config, batch: dict, device: torch.device) -> Callable[[], list[float]]:
+    """One training step whose phases (:data:`PHASES`) are timed one by one, on the clock
+    :func:`bench_timing.clock_for` picks."""
+    generator = torch.Generator(device=device).manual_seed(0)
+    clock = time.thread_time if bt.clock_for(device) else time.perf_counter
+    net_marks: list[float] = []
+
+    def mark(*_: object) -> None:
+        bt.sync(device)
+        net_marks.append(clock())
+
+    config.policy.noise_net.register_forward_pre_hook(mark)
+    config.policy.noise_net.register_forward_hook(mark)
+
+    def step() -> list[float]:
+        net_marks.clear()
+        bt.sync(device)
+        t0 = clock()
+        config.optimizer.zero_grad(set_to_none=True)
+        bt.sync(device)
+        t1 = clock()
+        loss = config.policy.compute_loss(batch, generator=generator)
+        bt.sync(device)
+        t2 = clock()
+        loss.backward()
+        bt.sync(device)
+        t3 = clock()
+        config.optimizer.step()
+        bt.sync(device)
+        t4 = clock()
+        config.ema.update(config.policy)
+        bt.sync(device)
+        t5 = clock()
+        net = net_marks[1] - net_marks[0] if len(net_marks) == 2 else float("nan")
+        return [t1 - t0, t2 - t1 - net, net, t3 - t2, t4 - t3, t5 - t4]
+
+    return step
+
+
+def phase_tables(name: str, args: Args, device: torch.device) -> tuple[list[str], dict]:
+    """Median milliseconds of each phase of the step, plain and every configuration, timed in
+    turn round by round, and each phase's ratio to plain's."""
+    size = PRESETS[name]
+    base = make_policy(size, args.seed, device, args.horizon)
+    batch = make_batch(args.batch, args.seed, device, args.horizon)
+    top, ranks = ranks_of(base, args.divisors)
+    configs = [build(base, None, args.adam_impl, "plain", device)]
+    for policy_name in args.policies:
+        for r in ranks:
+            if policy_name != "uniform" and r == top:
+                continue
+            label = f"r = {r}" if policy_name == "uniform" else f"{policy_name} {r}/{top}"
+            configs.append(build(base, r, args.adam_impl, label, device, args.path, policy_name))
+    steps = {c.name: phase_fn(c, batch, device) for c in configs}
+    for run in steps.values():
+        run()
+        run()
+    times: dict[str, list[list[float]]] = {k: [] for k in steps}
+    for _ in range(args.rounds):
+        for key, run in steps.items():
+            times[key].append(run())
+    medians = {
+        key: [statistics.median(t[i] for t in rows) for i in range(len(PHASES))]
+        for key, rows in times.items()
+    }
+    totals = {key: statistics.median(sum(t) for t in rows) for key, rows in times.items()}
+    plain = medians["plain"]
+    lines = [
+        f"### Phases of the step: {name}, U-Net {size.down_dims}, batch {args.batch}, horizon "
+        f"{args.horizon}, r_max = {top}, {args.rounds} rounds",
+        "",
+        "Median ms per phase (ratio to plain's median of that phase).",
+        "",
+        "| configuration | " + " | ".join(PHASES) + " | step |",
+        "|---|" + "---|" * (len(PHASES) + 1),
+    ]
+    for key, values in medians.items():
+        cells = [
+            f"{v * 1e3:.1f}" + ("" if key == "plain" else f" ({v / p:.2f})")
+            for v, p in zip(values, plain, strict=True)
+        ]
+        total = totals[key] * 1e3
+        ratio = "" if key == "plain" else f" ({totals[key] / totals['plain']:.3f})"
+        lines.append(f"| {key} | " + " | ".join(cells) + f" | {total:.1f}{ratio} |")
+    return lines, {"medians_s": medians, "step_s": totals, "phases": PHASES}
+
+
 def profile_tables(name: str, rank: int, args: Args, device: torch.device) -> list[str]:
     """torch.profiler op tables (self CPU time) of one plain and one modulated step."""
     from torch.profiler import ProfilerActivity, profile
@@ -462,6 +562,10 @@ def main(args: Args) -> dict:
         if args.adam:
             lines += [*adam_comparison(name, args, device), ""]
             continue
+        if args.phases:
+            table, results[name] = phase_tables(name, args, device)
+            lines += [*table, ""]
+            continue
         if args.macs:
             table, results[name] = multiply_adds(name, args, device)
             lines += [*table, ""]
@@ -496,6 +600,8 @@ def parse(argv: list[str] | None = None) -> Args:
                         help="compare the Adam implementations instead")  # fmt: skip
     parser.add_argument("--profile", type=int, default=None, metavar="RANK",
                         help="print op tables of a plain and a rank-RANK step instead")  # fmt: skip
+    parser.add_argument("--phases", action="store_true",
+                        help="time each phase of the step instead")  # fmt: skip
     parser.add_argument("--macs", action="store_true",
                         help="count the layers' multiply-adds instead (no timing)")  # fmt: skip
     parser.add_argument("--compile", action="store_true",

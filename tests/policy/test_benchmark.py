@@ -90,6 +90,22 @@ def test_policy_step_goals_and_inference(tmp_path):
     assert "| relative 8/64 | r_max/8 of each layer's own |" in text
 
 
+def test_policy_step_phases_cover_the_step():
+    import math
+
+    bench = _load("policy_step")
+    args = bench.Args(preset=("unet-16",), rounds=2, divisors=(1, 8), phases=True)
+    res = bench.main(args)
+    result = res["unet-16"]
+    assert set(result["medians_s"]) == {"plain", "r = 64", "r = 8"}
+    for name, phases in result["medians_s"].items():
+        assert len(phases) == len(bench.PHASES) == 6, name
+        assert all(math.isfinite(t) and t > 0 for t in phases), (name, phases)
+        # The U-Net's forward (timed by its hooks) is most of the loss's forward.
+        assert phases[2] > phases[1], (name, phases)
+    assert "| r = 8 | " in res["text"] and "| U-Net forward |" in res["text"]
+
+
 def test_policy_step_multiply_adds_are_what_torch_counts():
     """The --macs table's counts equal torch's FlopCounterMode on the ops that really run:
     plain, and each rank on the paths the rule picks (so the rule's costs are the real ones)."""
