@@ -236,19 +236,31 @@ def ranks_of(base: DiffusionPolicy, divisors: tuple[int, ...]) -> tuple[int, lis
     return top, sorted({max(1, top // d) for d in divisors}, reverse=True)
 
 
+def rank_configs(
+    base: DiffusionPolicy, args: Args, top: int, ranks: list[int], device: torch.device
+) -> list[Config]:
+    """A modulated copy of ``base`` per rank policy and rank (``args.policies``, ``ranks``);
+    every policy is full rank at r_max, so only the uniform one is built there."""
+    configs = []
+    for policy_name in args.policies:
+        for r in ranks:
+            if policy_name != "uniform" and r == top:
+                continue
+            label = f"r = {r}" if policy_name == "uniform" else f"{policy_name} {r}/{top}"
+            configs.append(build(base, r, args.adam_impl, label, device, args.path, policy_name))
+    return configs
+
+
 def run_preset(name: str, args: Args, device: torch.device) -> tuple[list[str], dict]:
     size = PRESETS[name]
     base = make_policy(size, args.seed, device, args.horizon)
     batch = make_batch(args.batch, args.seed, device, args.horizon)
     top, ranks = ranks_of(base, args.divisors)
     plain = build(base, None, args.adam_impl, "plain", device)
-    configs = [build(base, None, args.adam_impl, "plain (a second copy)", device)]
-    for policy_name in args.policies:
-        for r in ranks:
-            if policy_name != "uniform" and r == top:
-                continue  # every policy is full rank at r_max
-            label = f"r = {r}" if policy_name == "uniform" else f"{policy_name} {r}/{top}"
-            configs.append(build(base, r, args.adam_impl, label, device, args.path, policy_name))
+    configs = [
+        build(base, None, args.adam_impl, "plain (a second copy)", device),
+        *rank_configs(base, args, top, ranks, device),
+    ]
     if args.compile:
         eager = [(c.rank, c.name, c.policy_name) for c in configs[1:]]
         for r, label, policy_name in [(None, "plain", "uniform"), *eager]:
@@ -475,13 +487,10 @@ def phase_tables(name: str, args: Args, device: torch.device) -> tuple[list[str]
     base = make_policy(size, args.seed, device, args.horizon)
     batch = make_batch(args.batch, args.seed, device, args.horizon)
     top, ranks = ranks_of(base, args.divisors)
-    configs = [build(base, None, args.adam_impl, "plain", device)]
-    for policy_name in args.policies:
-        for r in ranks:
-            if policy_name != "uniform" and r == top:
-                continue
-            label = f"r = {r}" if policy_name == "uniform" else f"{policy_name} {r}/{top}"
-            configs.append(build(base, r, args.adam_impl, label, device, args.path, policy_name))
+    configs = [
+        build(base, None, args.adam_impl, "plain", device),
+        *rank_configs(base, args, top, ranks, device),
+    ]
     steps = {c.name: phase_fn(c, batch, device) for c in configs}
     for run in steps.values():
         run()
