@@ -97,7 +97,7 @@ def ignored_by_git(repo: Path) -> list[str]:
         ["git", "ls-files", "--others", "--ignored", "--exclude-standard", RESULTS],
         cwd=repo, capture_output=True, text=True, check=True,
     )  # fmt: skip
-    return out.stdout.split()
+    return out.stdout.splitlines()
 
 
 def test_no_file_under_results_is_ignored_by_git():
