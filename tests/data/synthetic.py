@@ -60,10 +60,17 @@ def assert_episode_equal(got: Episode, want: Episode) -> None:
 
 def append_forever(path: str) -> None:
     dataset = EpisodeDataset.open(path, mode="a")
-    print("ready", len(dataset), flush=True)
+    _report(f"ready {len(dataset)}")
     while True:
         dataset.append(synthetic_episode(len(dataset)))
-        print("committed", len(dataset), flush=True)
+        _report(f"committed {len(dataset)}")
+
+
+def _report(line: str) -> None:
+    """One line in one write, so a SIGKILL never leaves half of it (``print`` issues one write
+    per argument when Python runs unbuffered, as under ``PYTHONUNBUFFERED=1``)."""
+    sys.stdout.buffer.write(f"{line}\n".encode())
+    sys.stdout.buffer.flush()
 
 
 if __name__ == "__main__":

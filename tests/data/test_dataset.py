@@ -4,6 +4,7 @@ reads."""
 from __future__ import annotations
 
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -206,9 +207,10 @@ def test_sigkill_during_appends_never_loses_or_corrupts_committed_episodes(tmp_p
         assert writer.stdout.readline().startswith("ready")
         time.sleep(rng.uniform(0.05, 0.6))
         writer.send_signal(signal.SIGKILL)
-        out, _ = writer.communicate(timeout=30)
-        assert writer.returncode == -signal.SIGKILL
-        reported = [int(line.split()[1]) for line in out.splitlines() if line.startswith("commit")]
+        out = writer.stdout.read()  # through the same buffer readline used, to the end
+        writer.stdout.close()
+        assert writer.wait(timeout=30) == -signal.SIGKILL
+        reported = [int(n) for n in re.findall(r"^committed (\d+)$", out, flags=re.MULTILINE)]
         dataset = EpisodeDataset.open(path)
         if reported:
             assert reported[-1] <= len(dataset) <= reported[-1] + 1
