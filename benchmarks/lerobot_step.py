@@ -2,6 +2,7 @@
 
     .venv-lerobot/bin/python benchmarks/lerobot_step.py                      # minutes
     .venv-lerobot/bin/python benchmarks/lerobot_step.py --horizon 16 --rounds 9
+    .venv-lerobot/bin/python benchmarks/lerobot_step.py --macs --divisors 1 8  # arithmetic
 
 A step is what ``lerobot-train`` does per batch: ``policy.forward`` (LeRobot's diffusion loss),
 ``backward``, gradient clipping at the optimizer preset's norm, the preset's Adam step and
@@ -18,6 +19,10 @@ The U-Net's Conv1d and ConvTranspose1d layers are modulated. Rounds interleave p
 each variant (``bench_timing.py``); one torch thread, timed by the thread's CPU time. The goal
 for the best rank policy at r_max / 8, horizon 64, (128, 256, 512), batch 32: at most 0.75
 of plain.
+
+``--macs`` times nothing: it counts the modulated layers' multiply-adds in one LeRobot training
+step, each variant against plain (``layer_macs.py``), the floor that arithmetic puts under the
+step's ratio.
 """
 
 from __future__ import annotations
@@ -38,6 +43,7 @@ import drift_policy as dp
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_timing as bt
+import layer_macs as lm
 
 GOAL = 0.75  # at r_max / 8 with the best rank policy (horizon 64, (128, 256, 512), batch 32)
 
@@ -91,6 +97,48 @@ def stepper(policy: DiffusionPolicy, batch: dict[str, torch.Tensor]):
     return lambda: bt.timed(step, device)
 
 
+MODULATED = (nn.Conv1d, nn.ConvTranspose1d)
+
+
+def variants_of(base: DiffusionPolicy, policies: list[str], divisors: list[int]):
+    """(name, policy) of every modulated copy of ``base``: each rank policy at each r_max / d."""
+    for policy_name in policies:
+        for divisor in divisors:
+            policy = copy.deepcopy(base)
+            unet = dp.modulate(policy.diffusion.unet, layers=MODULATED)
+            r_max = dp.max_rank(unet)
+            if policy_name == "uniform":
+                dp.set_rank(unet, r_max // divisor, optimizer=None)
+            else:
+                dp.set_rank(unet, dp.relative_ranks(unet, 1 / divisor), optimizer=None)
+            trainable = dp.trainable_count(policy)
+            yield f"{policy_name} r_max/{divisor} ({trainable:,} trainable)", policy
+
+
+def goal_for(name: str, args: argparse.Namespace) -> str:
+    at_goal_size = (
+        args.horizon == 64 and args.batch == 32 and tuple(args.down_dims) == (128, 256, 512)
+    )
+    return f"<= {GOAL}" if "r_max/8" in name and at_goal_size else ""
+
+
+def multiply_adds(base: DiffusionPolicy, batch: dict, args: argparse.Namespace) -> list[str]:
+    """The table of ``--macs``: per variant, the modulated layers' multiply-adds per step."""
+    lines = [
+        "| variant | calls | plain GMAC | modulated GMAC | ratio | goal for the step |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, policy in variants_of(base, args.policies, args.divisors):
+        plain, modulated, calls = lm.step_multiply_adds(
+            policy.diffusion.unet, lambda policy=policy: policy.forward(batch)
+        )
+        lines.append(
+            f"| {name} | {calls} | {plain / 1e9:.3f} | {modulated / 1e9:.3f} | "
+            f"{modulated / plain:.3f} | {goal_for(name, args)} |"
+        )
+    return lines
+
+
 def main(argv: list[str] | None = None) -> str:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--down-dims", type=int, nargs="+", default=[128, 256, 512])
@@ -100,27 +148,27 @@ def main(argv: list[str] | None = None) -> str:
     parser.add_argument("--policies", nargs="+", default=["uniform", "relative"])
     parser.add_argument("--rounds", type=int, default=7)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument(
+        "--macs", action="store_true", help="count the layers' multiply-adds instead (no timing)"
+    )
     parser.add_argument("--markdown", help="also write the report to this file")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     started = time.perf_counter()
     base = make_policy(tuple(args.down_dims), args.horizon)
     batch = batch_of(base, args.batch)
+    if args.macs:
+        lines = [
+            f"Multiply-adds of the modulated layers in LeRobot's DiffusionPolicy training step, "
+            f"down_dims {tuple(args.down_dims)}, horizon {args.horizon}, batch {args.batch}",
+            "",
+            *multiply_adds(base, batch, args),
+        ]
+        return bt.finish(lines, started, args.markdown)
     variants = {"plain (a second copy)": stepper(copy.deepcopy(base), batch)}
-    r_max = None
-    for policy_name in args.policies:
-        for divisor in args.divisors:
-            policy = copy.deepcopy(base)
-            unet = dp.modulate(policy.diffusion.unet, layers=(nn.Conv1d, nn.ConvTranspose1d))
-            r_max = dp.max_rank(unet)
-            if policy_name == "uniform":
-                dp.set_rank(unet, r_max // divisor, optimizer=None)
-            else:
-                dp.set_rank(unet, dp.relative_ranks(unet, 1 / divisor), optimizer=None)
-            trainable = dp.trainable_count(policy)
-            variants[f"{policy_name} r_max/{divisor} ({trainable:,} trainable)"] = stepper(
-                policy, batch
-            )
+    for name, policy in variants_of(base, args.policies, args.divisors):
+        variants[name] = stepper(policy, batch)
+    r_max = dp.max_rank(dp.modulate(copy.deepcopy(base.diffusion.unet), layers=MODULATED))
     plain = stepper(copy.deepcopy(base), batch)
     clock = bt.clock_for(torch.device("cpu"))
     found = bt.interleaved(plain, variants, args.rounds, clock)
@@ -138,17 +186,9 @@ def main(argv: list[str] | None = None) -> str:
     for name, t in found.items():
         if name == "plain":
             continue
-        goal = (
-            f"<= {GOAL}"
-            if "r_max/8" in name
-            and args.horizon == 64
-            and args.batch == 32
-            and tuple(args.down_dims) == (128, 256, 512)
-            else ""
-        )
         lines.append(
             f"| {name} | {t['median_s']:.3f} | {t['ratio']:.3f} | {bt.spread(t)} | "
-            f"{t['ratio_other']:.3f} | {goal} |"
+            f"{t['ratio_other']:.3f} | {goal_for(name, args)} |"
         )
     return bt.finish(lines, started, args.markdown)
 

@@ -64,10 +64,11 @@ import torch
 
 import drift_policy as dp
 from drift_policy.diffusion import EMA, DiffusionPolicy, PolicyConfig
-from drift_policy.modulation import PATH_CHOICES, RankModulated, paths, set_compute_path
+from drift_policy.modulation import PATH_CHOICES, set_compute_path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_timing as bt
+import layer_macs as lm
 
 ACTION_DIM, STATE_DIM = 10, 16
 
@@ -371,34 +372,12 @@ def adam_comparison(name: str, args: Args, device: torch.device) -> list[str]:
 
 def layer_multiply_adds(policy: DiffusionPolicy, batch: dict) -> tuple[int, int, int]:
     """(plain, modulated, layer calls): multiply-adds of the modulated layers of
-    ``policy.noise_net`` in one training forward and backward at their current ranks, and as
-    plain layers. A layer at full rank counts as plain (it holds a dense weight)."""
-    calls: list[tuple[RankModulated, tuple[int, ...], bool]] = []
-
-    def record(layer: torch.nn.Module, inputs: tuple) -> None:
-        calls.append((layer, tuple(inputs[0].shape), inputs[0].requires_grad))
-
-    hooks = [
-        layer.register_forward_pre_hook(record)
-        for _, layer in dp.modulated_layers(policy.noise_net)
-    ]
-    try:
-        policy.compute_loss(batch, generator=torch.Generator().manual_seed(0))
-    finally:
-        for hook in hooks:
-            hook.remove()
-    plain = modulated = 0
-    for layer, shape, needs_dx in calls:
-        m, n = layer.spec.matrix_shape
-        dense = m * n * layer.spec.positions(shape) * (3 if needs_dx else 2)
-        rank = int(layer.rank)
-        if rank < min(m, n):
-            costs = paths.training_costs(layer.spec, rank, shape, needs_dx)
-            modulated += costs[paths.choose(layer.spec, rank, shape, needs_dx)]
-        else:
-            modulated += dense
-        plain += dense
-    return plain, modulated, len(calls)
+    ``policy.noise_net`` in one training step at their current ranks, and as plain layers
+    (:func:`layer_macs.step_multiply_adds`)."""
+    return lm.step_multiply_adds(
+        policy.noise_net,
+        lambda: policy.compute_loss(batch, generator=torch.Generator().manual_seed(0)),
+    )
 
 
 def multiply_adds(name: str, args: Args, device: torch.device) -> tuple[list[str], dict]:
