@@ -30,14 +30,17 @@ pick and place and on microwave), ``mbt`` (HG, D(L), D(LR), D(RR)), ``microwave-
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import datetime
 import json
 import os
+import signal
 import subprocess
 import sys
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from fractions import Fraction
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -302,29 +305,49 @@ def run_jobs(jobs: list[Job], count: int, say: Callable[[str], None] = print) ->
         f"running {len(pending)}, {count} at a time on cores {cores[:count]}")  # fmt: skip
     free, running, failed = list(cores[:count]), [], []
     total = len(pending)
-    try:
-        while pending or running:
-            while pending and free:
-                job = pending.pop(0)
-                slot = Running(job, free.pop(0), count)
-                running.append(slot)
-                say(f"[{total - len(pending)}/{total}] core {slot.core}: {job.name} "
-                    f"(log {job.folder / LOG})")  # fmt: skip
-            time.sleep(0.5)
-            for slot in [s for s in running if s.process.poll() is not None]:
-                running.remove(slot)
-                free.append(slot.core)
-                launch = slot.finish(slot.process.returncode)
-                done = slot.job.is_done()
-                if not done:
-                    failed.append(slot.job)
-                say(f"{'finished' if done else 'FAILED'}: {slot.job.name} in "
-                    f"{launch['wall_s']:.0f} s (exit {launch['returncode']})")  # fmt: skip
-    finally:
-        for slot in running:  # interrupted: stop the children (they resume next time)
-            slot.process.terminate()
-            slot.finish(slot.process.wait())
+    with _terminate_as_exit():
+        try:
+            while pending or running:
+                while pending and free:
+                    job = pending.pop(0)
+                    slot = Running(job, free.pop(0), count)
+                    running.append(slot)
+                    say(f"[{total - len(pending)}/{total}] core {slot.core}: {job.name} "
+                        f"(log {job.folder / LOG})")  # fmt: skip
+                time.sleep(0.5)
+                for slot in [s for s in running if s.process.poll() is not None]:
+                    running.remove(slot)
+                    free.append(slot.core)
+                    launch = slot.finish(slot.process.returncode)
+                    done = slot.job.is_done()
+                    if not done:
+                        failed.append(slot.job)
+                    say(f"{'finished' if done else 'FAILED'}: {slot.job.name} in "
+                        f"{launch['wall_s']:.0f} s (exit {launch['returncode']})")  # fmt: skip
+        finally:
+            for slot in running:  # interrupted: stop the children (they resume next time)
+                slot.process.terminate()
+                slot.finish(slot.process.wait())
     return failed
+
+
+@contextlib.contextmanager
+def _terminate_as_exit() -> Iterator[None]:
+    """SIGTERM (``kill``, a scheduler's time limit) raises SystemExit while the jobs run, so
+    their children are stopped and recorded; by default it would end this process at once
+    and leave them running, still writing to their run folders."""
+    if threading.current_thread() is not threading.main_thread():
+        yield  # signal handlers can only be set from the main thread
+        return
+
+    def exit_on(signum: int, _frame: object) -> None:
+        raise SystemExit(128 + signum)
+
+    previous = signal.signal(signal.SIGTERM, exit_on)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
 
 
 def collect_demonstrations(runs: list[PlannedRun]) -> None:

@@ -6,8 +6,13 @@ renders, with the seed bands checked on what it wrote."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import signal
+import subprocess
+import sys
+import time
 from datetime import datetime
 from pathlib import Path
 
@@ -177,6 +182,43 @@ def test_jobs_run_side_by_side_each_on_its_own_core_and_record_how_they_ran(tmp_
     assert [j.name for j in sweep.run_jobs(jobs, 2, say=lambda _: None)] == ["bad"]
     assert len((jobs[0].folder / "launches.jsonl").read_text().splitlines()) == 1
     assert len((jobs[3].folder / "launches.jsonl").read_text().splitlines()) == 2
+
+
+def test_a_terminated_sweep_stops_its_runs_and_records_how_they_ended(tmp_path):
+    """SIGTERM to a sweep (``kill``, a scheduler's time limit) stops its running children
+    before it exits: left running, they would go on writing to run folders that the next
+    sweep resumes."""
+    pid_file = tmp_path / "child.pid"
+    job = _probe_job(
+        tmp_path / "j", f"open({str(pid_file)!r}, 'w').write(str(os.getpid())); time.sleep(120)"
+    )
+    code = (
+        "from pathlib import Path\n"
+        "from drift_experiments import sweep\n"
+        f"job = sweep.Job('probe', {job.command!r}, Path({str(job.folder)!r}), "
+        f"Path({str(job.result)!r}), lambda: False)\n"
+        "sweep.run_jobs([job], 1, say=lambda _: None)\n"
+    )
+    runner = subprocess.Popen([sys.executable, "-c", code], cwd=REPOSITORY)
+    child = None
+    try:
+        deadline = time.monotonic() + 60
+        while not (pid_file.is_file() and pid_file.read_text()):
+            assert time.monotonic() < deadline and runner.poll() is None, "the job never started"
+            time.sleep(0.1)
+        child = int(pid_file.read_text())
+        runner.send_signal(signal.SIGTERM)
+        assert runner.wait(timeout=30) == 128 + signal.SIGTERM
+        with pytest.raises(ProcessLookupError):
+            os.kill(child, 0)  # stopped, and reaped by the sweep
+        child = None
+        (launch,) = [json.loads(line) for line in (job.folder / "launches.jsonl").open()]
+        assert launch["returncode"] == -signal.SIGTERM
+    finally:
+        runner.kill()
+        if child is not None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(child, signal.SIGKILL)
 
 
 def test_launch_records_name_repository_paths_relatively():
