@@ -168,7 +168,7 @@ def main(argv: list[str] | None = None) -> str:
     variants = {"plain (a second copy)": stepper(copy.deepcopy(base), batch)}
     for name, policy in variants_of(base, args.policies, args.divisors):
         variants[name] = stepper(policy, batch)
-    r_max = dp.max_rank(dp.modulate(copy.deepcopy(base.diffusion.unet), layers=MODULATED))
+    r_max = dp.max_rank(policy.diffusion.unet)  # every variant's: the layers' full ranks
     plain = stepper(copy.deepcopy(base), batch)
     clock = bt.clock_for(torch.device("cpu"))
     found = bt.interleaved(plain, variants, args.rounds, clock)
