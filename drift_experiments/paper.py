@@ -12,6 +12,8 @@ benchmark      Expert, BC, HG, D(L), D(LR), D(RR),     SR, MSD, NEL, CT
 mbt            HG, D(L), D(LR), D(RR)                  SR, MBT offline / online / all
 microwave-rmin the rmin rows on microwave              SR, MBT (and HG as the reference)
 appendix       D, QR, FPMO, MPLO, DSR, QLoRA           SR, MBT (ratios to D)
+rank-policies  HG; D(RR) with the uniform, relative    SR, CT, MBT offline / online / all
+               and energy rank policies                (not in the paper: its Limitations)
 ============== ======================================= ========================================
 
 The conventions of our figures, stated under every table: SR, NEL, CT and MBT are the mean
@@ -45,7 +47,7 @@ TASK_NAMES = {
     "lift": "robosuite Lift",
     "can": "robosuite Can",
 }
-Kind = Literal["mbt", "benchmark"]
+Kind = Literal["mbt", "benchmark", "cost"]
 MBT_STAGES = ("offline", "online", "all")
 
 
@@ -284,8 +286,36 @@ APPENDIX = Table(
     speed_note=APPENDIX_SPEED_NOTE,
 )  # fmt: skip
 
+# Not a table of the paper: its Limitations section calls the uniform rank a limitation ("the
+# rank adjustment of different convolutional blocks in this work is applied uniformly") and
+# per-layer ranks future work. The same D(RR) (drift-dagger's default, full rank offline, r_min
+# online) under each rank policy, beside HG, for what the policy does to time and success.
+RANK_POLICIES = Table(
+    name="rank-policies",
+    title="Rank policies: one rank for every layer, or a rank per layer (not in the paper)",
+    kind="cost",
+    tasks=(PNP,),
+    first_column="Rank policy",
+    paper_setup="the uniform rank only; its Limitations name per-layer ranks as future work",
+    rows=(
+        Row("hg", "HG", HG, reference=True),
+        Row("uniform", "D(RR) uniform", DRR),
+        Row("relative", "D(RR) relative", (*DRR, "--rank-policy", "relative")),
+        Row("energy", "D(RR) energy", (*DRR, "--rank-policy", "energy")),
+    ),
+    note="D(RR): `drift-dagger`, its default (full rank offline, r_min from the switch to "
+    "online). Uniform: every layer at min(r_min, its own full rank), the paper's; relative: "
+    "every layer at the same fraction r_min / r_max of its own full rank; energy: every "
+    "layer at the smallest rank that keeps 0.9 of its spectral energy at r_min "
+    '(`--rank-policy`, docs/policy.md, "Per-layer ranks").',
+    speed_note="Machine-speed check: epoch 1 is each run's first bootstrapping epoch (mean "
+    "batch time, mean ± sample std over seeds), the same full-rank step in every row (D(RR) "
+    "bootstraps at full rank whatever its rank policy). Where epoch 1 differs between rows, "
+    "the machine ran at another speed: compare such rows by the MBT ÷ epoch 1 columns.",
+)
+
 TABLES: dict[str, Table] = {
-    t.name: t for t in (DECAY, RMIN, BENCHMARK, MBT, MICROWAVE_RMIN, APPENDIX)
+    t.name: t for t in (DECAY, RMIN, BENCHMARK, MBT, MICROWAVE_RMIN, APPENDIX, RANK_POLICIES)
 }
 
 
@@ -559,6 +589,30 @@ def benchmark_table(table: Table, task: str, figures: Sequence[RowFigures]) -> l
     return lines
 
 
+def cost_table(table: Table, task: str, figures: Sequence[RowFigures]) -> list[str]:
+    """Markdown lines: SR, CT and the three mean batch times, each time with its ratio to the
+    base row (a table with no paper numbers: ours only)."""
+    by = table.base_label
+    header = [table.first_column, "seeds", "SR", "CT (s)", f"÷ {by}"]
+    for stage in MBT_STAGES:
+        header += [f"MBT {stage} (ms)", f"÷ {by}"]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    base = _base(table, figures)
+    for f in figures:
+        ct = f.per_seed("ct")
+        cells = [f.row.label, f.seeds_cell(), f.per_seed("sr").cell(".2f"), ct.cell(".0f")]
+        cells.append(_ratio(ct, base.per_seed("ct") if base is not None else None))
+        for stage in MBT_STAGES:
+            ours = f.per_seed(f"mbt_{stage}")
+            cells += [ours.cell(".1f", 1e3)]
+            cells.append(_ratio(ours, base.per_seed(f"mbt_{stage}") if base is not None else None))
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+_RENDERERS = {"mbt": mbt_table, "benchmark": benchmark_table, "cost": cost_table}
+
+
 @dataclasses.dataclass(frozen=True)
 class Context:
     """What the notes under a table say about how our figures were made."""
@@ -632,6 +686,13 @@ def conventions(kind: Kind, base: str = "HG") -> str:
         "Ours: mean ± sample standard deviation (ddof 1) over the seeds of a row, a single "
         "seed its value alone"
     )
+    if kind == "cost":
+        return (
+            f"{common}. CT: cumulative training time (training compute only), in s; MBT: mean "
+            "batch training time (optimizer step, EMA) of the offline epochs, of the online "
+            "iterations and of all batches, in ms; both on this machine's CPU. "
+            f"÷ {base}: the ratio of the mean to {base}'s on the same task and preset."
+        )
     if kind == "mbt":
         return (
             f"{common}. MBT: mean batch training time (optimizer step, EMA) of the offline "
@@ -663,10 +724,9 @@ def render(table: Table, figures_by_task: dict[str, Sequence[RowFigures]], conte
         out += ["", table.note]
     for task, figures in figures_by_task.items():
         out += ["", f"### {TASK_NAMES.get(task, task)}", ""]
-        lines = (mbt_table if table.kind == "mbt" else benchmark_table)(table, task, figures)
-        out += lines
+        out += _RENDERERS[table.kind](table, task, figures)
         out += ["", conventions(table.kind, table.base_label), _split_note(figures)]
         out += [note for note in (_launch_note(figures), _missing_note(figures)) if note]
-        if table.kind == "mbt":
+        if table.kind in ("mbt", "cost"):
             out += ["", *speed_table(table, figures), "", table.speed_note or SPEED_NOTE]
     return "\n".join(out) + "\n"

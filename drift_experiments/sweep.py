@@ -4,7 +4,9 @@ Tables (:mod:`drift_experiments.paper` holds their rows and the paper's numbers)
 (HG and D(RR) with the six decay functions), ``rmin`` (D(RR) with r_min = r_max/32, /16, /8,
 /4; HG as the reference of the ratios), ``benchmark`` (Expert, BC, HG, D(L), D(LR), D(RR) on
 pick and place and on microwave), ``mbt`` (HG, D(L), D(LR), D(RR)), ``microwave-rmin`` and
-``appendix`` (the appendix's variants beside D: QR, FPMO, MPLO, DSR, QLoRA; ratios to D).
+``appendix`` (the appendix's variants beside D: QR, FPMO, MPLO, DSR, QLoRA; ratios to D), and
+one that is not the paper's: ``rank-policies`` (D(RR) under the uniform, relative and energy
+rank policies beside HG: success, CT and batch times).
 
 1. The plan: every row times every seed (0 .. N-1) is one run (``python -m
    drift_experiments`` with the row's flags) in the folder its settings name
@@ -54,7 +56,9 @@ from drift_experiments.provenance import provenance, relative_to_repository
 from drift_experiments.run_folder import SETTINGS, read_experiment
 from drift_experiments.settings import PresetName, Settings, Split, Task, parse_settings
 
-TableName = Literal["decay", "rmin", "benchmark", "mbt", "microwave-rmin", "appendix"]
+TableName = Literal[
+    "decay", "rmin", "benchmark", "mbt", "microwave-rmin", "appendix", "rank-policies"
+]
 LAUNCHES = "launches.jsonl"
 LOG = "reproduce.log"
 
@@ -64,7 +68,8 @@ class SweepSettings:
     """Which table to regenerate, with how many seeds, how many runs at a time, and where."""
 
     table: Annotated[TableName, tyro.conf.Positional]
-    """the table to regenerate: decay, rmin, benchmark, mbt, microwave-rmin or appendix"""
+    """the table to regenerate: decay, rmin, benchmark, mbt, microwave-rmin, appendix or
+    rank-policies (not the paper's: D(RR) under each rank policy beside HG)"""
     preset: PresetName = "cpu"
     """the preset of every run"""
     seeds: int = 3

@@ -554,6 +554,57 @@ def test_report_only_renders_the_appendix_with_ratios_to_d(tmp_path):
     assert "QLoRA starts with LoRA adapters of rank r_max on its NF4 base" in markdown
 
 
+# -- the rank-policy table -------------------------------------------------------------------
+
+
+def test_report_only_renders_the_rank_policies_with_time_ratios_to_hg(tmp_path):
+    argv = ["rank-policies", "--preset=smoke", "--seeds=2", "--report-only", f"--out={tmp_path}"]
+    runs = _planned(argv)
+    group = tmp_path / "pick_place-state-smoke"
+    # The uniform row is drift-dagger's default run (the benchmark's D(RR)); the others differ
+    # from it by the rank policy alone.
+    assert runs["uniform", 0].folder == group / "drift-dagger-s0"
+    assert runs["relative", 1].folder == group / "drift-dagger-rank_policy=relative-s1"
+    assert runs["energy", 0].folder == group / "drift-dagger-rank_policy=energy-s0"
+    assert runs["hg", 1].folder == group / "hg-dagger-s1"
+    for key in ("relative", "energy"):
+        config = _config(runs[key, 0].flags)
+        assert (config.algo, config.decay, config.rank_policy) == ("drift-dagger", "none", key)
+    T, F = True, False
+    for (key, seed), sr, successes, ct, off, on, overall in [
+        (("hg", 0), 1.0, [T, T], 100.0, 0.100, 0.080, 0.090),
+        (("hg", 1), 1.0, [T, T], 140.0, 0.120, 0.100, 0.110),
+        (("relative", 0), 0.5, [T, F], 90.0, 0.100, 0.060, 0.080),
+        (("relative", 1), 1.0, [T, T], 102.0, 0.120, 0.080, 0.100),
+    ]:
+        run = runs[key, seed]
+        figures = {"ct": ct, "off": off, "on": on, "all": overall, "epoch1": off}
+        _fake_run(run.folder, run.experiment, sr, successes, [30, 48], **figures)
+    markdown = sweep.reproduce(parse_sweep(argv))
+    assert (tmp_path / "tables" / "rank-policies-smoke.md").read_text() == markdown
+    assert _cells(markdown, "Rank policy") == [
+        "Rank policy", "seeds", "SR", "CT (s)", "÷ HG", "MBT offline (ms)", "÷ HG",
+        "MBT online (ms)", "÷ HG", "MBT all (ms)", "÷ HG",
+    ]  # fmt: skip
+    assert _cells(markdown, "HG") == [
+        "HG", "2/2", "1.00 ± 0.00", "120 ± 28", "1.00", "110.0 ± 14.1", "1.00",
+        "90.0 ± 14.1", "1.00", "100.0 ± 14.1", "1.00",
+    ]  # fmt: skip
+    # CT 96 / 120; online 70 / 90; all 90 / 100: each stage divided by HG's own.
+    assert _cells(markdown, "D(RR) relative") == [
+        "D(RR) relative", "2/2", "0.75 ± 0.35", "96 ± 8", "0.80", "110.0 ± 14.1", "1.00",
+        "70.0 ± 14.1", "0.78", "90.0 ± 14.1", "0.90",
+    ]  # fmt: skip
+    assert _cells(markdown, "D(RR) uniform")[1:5] == [
+        "0/2 (s0 missing, s1 missing)", "missing", "missing", "-",
+    ]  # fmt: skip
+    assert _cells(markdown, "Rank policy", table=1)[2] == "÷ HG"
+    assert _cells(markdown, "D(RR) relative", table=1)[1:3] == ["110.0 ± 14.1", "1.00"]
+    assert "CT: cumulative training time (training compute only), in s" in markdown
+    assert "the same full-rank step in every row" in markdown
+    assert "The paper: the uniform rank only" in markdown
+
+
 @pytest.mark.slow
 def test_the_appendix_table_runs_every_variant_at_the_smoke_preset(tmp_path):
     require_torchao()
