@@ -326,8 +326,10 @@ def _run_folders(group: str | Path, variant: str) -> dict[str, Path]:
         if not folder.is_dir():
             raise FileNotFoundError(f"run group folder {str(folder)!r} does not exist")
         for run in folder.glob(f"{variant}-s*"):
-            if (run / "metrics.jsonl").exists():
-                found[run.name.rsplit("-s", 1)[1]] = run
+            # "drift-dagger-lora-s*" also matches drift-dagger-lora-sched-s0: keep exact names
+            name, _, seed = run.name.rpartition("-s")
+            if name == variant and seed.isdigit() and (run / "metrics.jsonl").exists():
+                found[seed] = run
     return found
 
 

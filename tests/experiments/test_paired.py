@@ -39,6 +39,17 @@ def test_pairs_are_counted_by_training_and_evaluation_seed(tmp_path):
         paired_outcomes(tmp_path, "hg-dagger", "drift-dagger")
 
 
+def test_a_variant_is_not_paired_with_runs_of_a_longer_name(tmp_path):
+    T, F = True, False
+    _run(tmp_path / "hg-dagger-s0", [T, T, T])
+    _run(tmp_path / "drift-dagger-lora-s0", [T, T, F])
+    _run(tmp_path / "drift-dagger-lora-sched-s0", [F, F, F])  # also matches "lora-s*"
+    _run(tmp_path / "hg-dagger-s1", [T, T, T])
+    _run(tmp_path / "drift-dagger-lora-sched-s1", [F, F, F])  # no drift-dagger-lora-s1
+    found = paired_outcomes(tmp_path, "hg-dagger", "drift-dagger-lora")
+    assert found == PairedOutcomes(pairs=3, a_successes=3, b_successes=2, only_a=1, only_b=0)
+
+
 def test_a_group_joined_from_a_rerun_and_the_runs_it_did_not_repeat(tmp_path):
     T, F = True, False
     new, old = tmp_path / "new", tmp_path / "old"
