@@ -120,6 +120,7 @@ def dagger_config(settings: Settings, r_max: int, cos_threshold: float) -> Dagge
         online_epochs=c.online_epochs,
         batch_size=c.batch_size,
         lr=c.lr,
+        lr_warmup_steps=c.lr_warmup_steps,
         r_min=resolve_rank(c.r_min, r_max),
         decay=c.decay,
         tau=c.tau,

@@ -87,6 +87,8 @@ class RunConfig:
     """Adam's learning rate"""
     r_min: Rank
     """terminal rank: an int, or a fraction of r_max such as 1/8"""
+    lr_warmup_steps: int = 0
+    """optimizer steps over which the learning rate rises linearly to lr (0: none)"""
     online_epochs: float = 1.0
     """passes over the whole dataset after each rollout"""
     decay: Decay | None = None
@@ -152,7 +154,7 @@ class RunConfig:
         for name in positive:
             if getattr(self, name) < 1:
                 raise ValueError(f"RunConfig.{name} must be >= 1, got {getattr(self, name)!r}")
-        for name in ("online_iterations", "full_rank_margin", "eval_every"):
+        for name in ("online_iterations", "full_rank_margin", "eval_every", "lr_warmup_steps"):
             if getattr(self, name) < 0:
                 raise ValueError(f"RunConfig.{name} must be >= 0, got {getattr(self, name)!r}")
         for name in ("down_dims", "image_widths"):

@@ -402,8 +402,13 @@ def our_setup(preset_name: str, task: str) -> str:
         f"{p.demos} demonstrations, {p.offline_epochs} bootstrapping epochs, "
         f"{p.online_iterations} online iterations x {p.online_epochs:g} passes, U-Net "
         f"{p.down_dims} (r_max {r_max}), r_min {shown}, {_decay(p)}, batch "
-        f"{p.batch_size}, lr {p.lr:g}, {p.eval_episodes} evaluation episodes, {_observations(p)}"
+        f"{p.batch_size}, lr {p.lr:g}{_warmup(p)}, {p.eval_episodes} evaluation episodes, "
+        f"{_observations(p)}"
     )
+
+
+def _warmup(p: RunConfig) -> str:
+    return f" (warmed up over {p.lr_warmup_steps} steps)" if p.lr_warmup_steps else ""
 
 
 def _load(run: PlannedRun) -> paper.RunResult:

@@ -37,6 +37,9 @@ class DaggerConfig:
     online_iterations: int = 100
     batch_size: int = 256
     lr: float = 1e-4
+    # Optimizer steps over which the learning rate rises linearly from lr / warmup to lr
+    # (0: lr from the first step). Chi et al.'s diffusion policy and LeRobot's warm up over 500.
+    lr_warmup_steps: int = 0
     online_epochs: float = 1.0  # passes over the whole dataset after each rollout
     r_min: int = 256
     r_max: int | None = None  # None: the adapted module's largest layer rank
@@ -69,7 +72,13 @@ class DaggerConfig:
             self._require(
                 name, _is_int(getattr(self, name)) and getattr(self, name) >= 1, "an int >= 1"
             )
-        for name in ("online_iterations", "eval_every", "full_rank_margin", "seed"):
+        for name in (
+            "online_iterations",
+            "eval_every",
+            "full_rank_margin",
+            "seed",
+            "lr_warmup_steps",
+        ):
             self._require(
                 name, _is_int(getattr(self, name)) and getattr(self, name) >= 0, "an int >= 0"
             )

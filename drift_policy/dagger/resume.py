@@ -118,7 +118,11 @@ def set_rng_state(
 #: Settings added to :class:`~drift_policy.dagger.DaggerConfig` after checkpoints were first
 #: written, each with the value that keeps the earlier code's behaviour: a checkpoint that does
 #: not record one was written with that value.
-ADDED_SETTINGS: dict[str, Any] = {"rank_policy": "uniform", "final_share": None}
+ADDED_SETTINGS: dict[str, Any] = {
+    "rank_policy": "uniform",
+    "final_share": None,
+    "lr_warmup_steps": 0,
+}
 
 
 def check_config(saved: dict[str, Any], config: dict[str, Any], run_dir: Path) -> None:

@@ -125,6 +125,7 @@ class Trainer:
         self.scheduler: RankScheduler | None = None
         self.ema: EMA | None = None
         self.replica: nn.Module | None = None  # the DDP wrapper (several processes only)
+        self.updates = 0  # optimizer steps taken (the learning-rate warmup counts them)
         # Keywords of compute_loss the structure asks for (DSR's timestep_share online).
         self.loss_options: dict[str, Any] = {}
 
@@ -157,6 +158,7 @@ class Trainer:
             "scheduler": None if self.scheduler is None else self.scheduler.state_dict(),
             "ema": None if self.ema is None else self.ema.state_dict(),
             "rng": resume.rng_state(self.rng, self._generators()),
+            "updates": self.updates,
         }
 
     def restore(self, structure: Structure, saved: dict[str, Any]) -> None:
@@ -177,6 +179,13 @@ class Trainer:
             self.ema = EMA(self.policy, power=cfg.ema_power)
             self.ema.load_state_dict(saved["ema"])
         resume.set_rng_state(saved["rng"], self.rng, self._generators())
+        if "updates" not in saved and cfg.lr_warmup_steps > 0:
+            raise ValueError(
+                "the checkpoint does not count its optimizer steps (saved before the "
+                f"learning-rate warmup existed): it cannot resume with lr_warmup_steps="
+                f"{cfg.lr_warmup_steps}"
+            )
+        self.updates = saved.get("updates", 0)
         self._wrap()
 
     def _follow(self, structure: Structure) -> None:
@@ -233,7 +242,9 @@ class Trainer:
                         tensors, generator=self.train_gen, **self.loss_options
                     )
                 loss.backward()
+                self._set_lr()
                 self.optimizer.step()
+                self.updates += 1
                 if self.plan.after_step(self.module, self.optimizer):
                     self._wrap()
                 if self.ema is not None:
@@ -244,6 +255,17 @@ class Trainer:
                 raise FloatingPointError(f"training loss became {value}")
             losses.append(value)
         return UnitFigures(batches, seconds, float(np.mean(losses)))
+
+    def _set_lr(self) -> None:
+        """The learning rate of the next step, in every param group (rank changes add
+        groups): ``lr`` after the warmup, ``lr * (k + 1) / warmup`` at step ``k`` before."""
+        assert self.optimizer is not None
+        warmup = self.config.lr_warmup_steps
+        if warmup == 0:
+            return
+        lr = self.config.lr * min(1.0, (self.updates + 1) / warmup)
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
 
     def end_epoch(self) -> Change:
         """After an offline epoch: the scheduler's next rank (timed as training compute)."""
