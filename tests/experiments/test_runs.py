@@ -365,13 +365,14 @@ def test_a_checkpoint_holding_other_objects_is_refused_unloaded(out, tmp_path):
 
 def test_a_folder_recorded_before_the_rank_policies_is_the_same_experiment(tmp_path):
     # settings.json of a run from before the rank policies holds neither rank_policy nor
-    # final_share; it ran the uniform rank, so its folder resumes and renders as this run's.
+    # final_share (nor lr_warmup_steps); it ran the uniform rank without a warmup, so its
+    # folder resumes and renders as this run's.
     from drift_experiments.run_folder import OtherExperimentError, check_same_experiment
 
     settings = Settings(algo="drift-dagger", preset="smoke", config=PRESETS["smoke"])
     experiment = settings.experiment()
     older = dict(experiment["settings"])
-    del older["rank_policy"], older["final_share"]
+    del older["rank_policy"], older["final_share"], older["lr_warmup_steps"]
     (tmp_path / "checkpoint.pt").write_bytes(b"")
     document = {"experiment": {**experiment, "settings": older}}
     (tmp_path / "settings.json").write_text(json.dumps(document))

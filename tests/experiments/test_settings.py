@@ -65,6 +65,9 @@ def test_flags_reach_the_config_and_the_run_name():
     off = parse_settings(["--decay=none", "--tau=None", "--gate-distance=None"])
     assert off.config.decay == "none" and off.config.gate_distance is None
     assert build.dagger_config(off, 128, 0.9).gate.distance_threshold is None
+    warm = parse_settings(["--lr-warmup-steps=500"])
+    assert build.dagger_config(warm, 128, 0.9).lr_warmup_steps == 500
+    assert warm.run_folder().name == "drift-dagger-lr_warmup_steps=500-s0"
     # Output options are not settings: the run folder does not change with them.
     shown = parse_settings(["--no-plots", "--videos=0", "--threads=1", "--no-progress"])
     assert shown.run_folder() == parse_settings([]).run_folder()
@@ -78,7 +81,7 @@ def test_flags_reach_the_config_and_the_run_name():
 @pytest.mark.parametrize(
     "argv",
     [["--r-min=3/2"], ["--r-min=0"], ["--preset=cpu-huge"], ["--decay=step"], ["--demos=0"],
-     ["--videos=-1"], ["--algo=dagger"], ["--crop=200"]],
+     ["--videos=-1"], ["--algo=dagger"], ["--crop=200"], ["--lr-warmup-steps=-1"]],
 )  # fmt: skip
 def test_bad_flags_exit_naming_the_flag(argv, capsys):
     with pytest.raises(SystemExit) as info:
