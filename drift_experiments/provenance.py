@@ -58,6 +58,31 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+@functools.cache
+def cpu_identity() -> dict[str, Any]:
+    """The processor's family and model numbers and its widest vector extension
+    (``/proc/cpuinfo`` on x86 Linux; None where not known). Two machines may report the same
+    model name and differ in both: in speed, and, through the kernels a library picks for
+    the extension, in the last bits of floating-point results."""
+    identity: dict[str, Any] = {"family": None, "model": None, "vector": None}
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return identity
+    fields: dict[str, str] = {}
+    for line in text.split("\n\n", 1)[0].splitlines():  # the first processor's block
+        key, _, value = line.partition(":")
+        fields[key.strip()] = value.strip()
+    for key, name in (("cpu family", "family"), ("model", "model")):
+        if fields.get(key, "").isdigit():
+            identity[name] = int(fields[key])
+    if "flags" in fields:
+        flags = set(fields["flags"].split())
+        widest = [v for v in ("avx512f", "avx2", "avx", "sse4_2") if v in flags]
+        identity["vector"] = widest[0] if widest else "none"
+    return identity
+
+
 def provenance() -> dict[str, Any]:
     """All of it, as one JSON-ready record."""
     return {
@@ -65,6 +90,7 @@ def provenance() -> dict[str, Any]:
         "versions": package_versions(),
         "python": platform.python_version(),
         "cpu": cpu_model(),
+        "cpu_id": cpu_identity(),
         "cpu_count": os.cpu_count(),
         "platform": sys.platform,
     }

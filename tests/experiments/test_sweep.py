@@ -459,6 +459,7 @@ def test_a_two_row_smoke_sweep_runs_resumes_and_renders(tmp_path, capsys):
         # the command names no absolute path of this machine.
         for record in (summary["sessions"][0], launch["provenance"]):
             assert record["versions"]["torch"] and record["cpu"] and "commit" in record
+            assert set(record["cpu_id"]) == {"family", "model", "vector"}
         assert launch["command"][1:3] == ["-m", "drift_experiments"]
         assert not any(str(REPOSITORY) in part for part in launch["command"])
         cores.add(launch["core"])
