@@ -17,6 +17,7 @@ BAD = {
     "online_iterations": [-1, 2.0, True, 1000],  # 1000: beyond the online seed band
     "batch_size": [0, 2.5, False],
     "lr": [0, -1e-3, NAN, INF, "0.1", True],
+    "lr_warmup_steps": [-1, 2.5, True, "500", None],
     "online_epochs": [0, -1.0, NAN, INF],
     "r_min": [0, 1.5, True, None],
     "r_max": [0, 2.5, True],

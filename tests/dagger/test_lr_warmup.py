@@ -88,8 +88,3 @@ def test_a_checkpoint_without_a_step_count_resumes_only_without_warmup():
     with pytest.raises(ValueError, match="lr_warmup_steps=10"):
         warmed.restore(warmed.plan.start(), saved)
 
-
-@pytest.mark.parametrize("value", [-1, 2.5, True])
-def test_the_warmup_is_checked(value):
-    with pytest.raises(ValueError, match=r"lr_warmup_steps must be an int >= 0, got"):
-        DaggerConfig(algo="hg-dagger", lr_warmup_steps=value)
