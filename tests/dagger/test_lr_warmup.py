@@ -87,4 +87,3 @@ def test_a_checkpoint_without_a_step_count_resumes_only_without_warmup():
     warmed = _trainer(warmup=10)
     with pytest.raises(ValueError, match="lr_warmup_steps=10"):
         warmed.restore(warmed.plan.start(), saved)
-
