@@ -164,6 +164,12 @@ class Trainer:
     def restore(self, structure: Structure, saved: dict[str, Any]) -> None:
         """A resumed run: rebuild the recorded structure, then load every state."""
         cfg = self.config
+        if "updates" not in saved and cfg.lr_warmup_steps > 0:
+            raise ValueError(
+                "the checkpoint does not count its optimizer steps (saved before the "
+                f"learning-rate warmup existed): it cannot resume with lr_warmup_steps="
+                f"{cfg.lr_warmup_steps}"
+            )
         self.plan.build(self.module, structure)
         self._follow(structure)
         self.policy.load_state_dict(saved["policy"])  # restores every layer's rank too
@@ -179,12 +185,6 @@ class Trainer:
             self.ema = EMA(self.policy, power=cfg.ema_power)
             self.ema.load_state_dict(saved["ema"])
         resume.set_rng_state(saved["rng"], self.rng, self._generators())
-        if "updates" not in saved and cfg.lr_warmup_steps > 0:
-            raise ValueError(
-                "the checkpoint does not count its optimizer steps (saved before the "
-                f"learning-rate warmup existed): it cannot resume with lr_warmup_steps="
-                f"{cfg.lr_warmup_steps}"
-            )
         self.updates = saved.get("updates", 0)
         self._wrap()
 
