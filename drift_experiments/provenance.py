@@ -47,32 +47,31 @@ def package_versions() -> dict[str, str | None]:
 
 
 @functools.cache
+def _cpuinfo() -> dict[str, str]:
+    """The first processor's fields in ``/proc/cpuinfo`` (empty where there is none)."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return {}
+    fields: dict[str, str] = {}
+    for line in text.split("\n\n", 1)[0].splitlines():
+        key, _, value = line.partition(":")
+        fields[key.strip()] = value.strip()
+    return fields
+
+
 def cpu_model() -> str:
     """The processor's model name (``/proc/cpuinfo`` on Linux, else the platform's word)."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
+    return _cpuinfo().get("model name") or platform.processor() or platform.machine()
 
 
-@functools.cache
 def cpu_identity() -> dict[str, Any]:
     """The processor's family and model numbers and its widest vector extension
     (``/proc/cpuinfo`` on x86 Linux; None where not known). Two machines may report the same
     model name and differ in both: in speed, and, through the kernels a library picks for
     the extension, in the last bits of floating-point results."""
     identity: dict[str, Any] = {"family": None, "model": None, "vector": None}
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return identity
-    fields: dict[str, str] = {}
-    for line in text.split("\n\n", 1)[0].splitlines():  # the first processor's block
-        key, _, value = line.partition(":")
-        fields[key.strip()] = value.strip()
+    fields = _cpuinfo()
     for key, name in (("cpu family", "family"), ("model", "model")):
         if fields.get(key, "").isdigit():
             identity[name] = int(fields[key])
